@@ -1,0 +1,15 @@
+"""POMDP models, the TorchRL env over them, and the problem registry."""
+from torchrl_voila.envs.model import POMDPModel
+from torchrl_voila.envs.validation import POMDPInputError
+from torchrl_voila.envs.env import POMDPEnv
+from torchrl_voila.envs.registry import make, make_model, register, registered_problems
+
+__all__ = [
+    "POMDPModel",
+    "POMDPEnv",
+    "POMDPInputError",
+    "make",
+    "make_model",
+    "register",
+    "registered_problems",
+]

@@ -1,0 +1,311 @@
+"""The batched, stateless generative POMDP model contract.
+
+Every planner, the particle filter, :class:`~torchrl_voila.envs.POMDPEnv` and the
+benchmarks talk to a problem only through :class:`POMDPModel`. Hand-crafted problems
+(:mod:`torchrl_voila.envs.problems`) and learned models
+(:class:`~torchrl_voila.envs.learned.LearnedPOMDPModel`) both implement it, so none of
+those consumers knows which one it holds.
+
+Conventions (one simulation = one row of the leading batch dimension ``N``):
+
+* ``td["state"]``: a (possibly nested) TensorDict of per-simulation state tensors, described
+  by :attr:`POMDPModel.state_spec` (no batch dims).
+* ``td["action"]``: ``int64[N]``, in ``[0, num_actions)``.
+* :meth:`POMDPModel.step` writes ``("next", "state")``, ``("next", "observation")``,
+  ``("next", "reward")`` (``float32[N]``) and ``("next", "terminated")`` (``bool[N]``).
+* Episode-level known facts (a known obstacle map, rock positions) are a *task*: a TensorDict
+  drawn by :meth:`POMDPModel.sample_task` and copied into every particle by
+  :meth:`POMDPModel.initial_belief`. Problems without one return an empty TensorDict.
+* Randomness always comes from a ``torch.Generator``: the one passed in, or the model's own
+  (:attr:`POMDPModel.generator`, reseeded with :meth:`POMDPModel.manual_seed`); never torch's
+  global RNG.
+
+Batch shapes: the public methods accept any batch shape and flatten it for the subclass hooks
+(``_step``, ``_observation_log_prob``, ...) which only ever see a flat ``[N]`` batch.
+"""
+from __future__ import annotations
+
+import abc
+import math
+from typing import Sequence
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Categorical, Composite, TensorSpec
+
+from torchrl_voila.envs.validation import (
+    check_action,
+    check_observation,
+    check_state,
+)
+
+__all__ = ["POMDPModel"]
+
+
+class POMDPModel(abc.ABC):
+    """Base class of batched generative POMDP models.
+
+    Subclasses set, in ``__init__``: :attr:`state_spec` (a :class:`~torchrl.data.Composite`),
+    :attr:`action_spec` (:class:`~torchrl.data.Categorical`), :attr:`observation_spec`,
+    :attr:`discount`, :attr:`max_episode_steps`, and implement :meth:`_initial_belief` and
+    :meth:`_step`; :meth:`_observation_log_prob` where the filter needs it (every problem
+    here has one). Optional hooks: :meth:`_observation_key` (discrete observations),
+    :meth:`_leaf_value`, :meth:`_rejuvenate`, :meth:`_sample_task` with :attr:`task_spec`.
+
+    Examples:
+        >>> from torchrl_voila.envs.problems import Tiger
+        >>> model = Tiger(seed=0)
+        >>> belief = model.initial_belief(4)
+        >>> belief["state"].shape
+        torch.Size([4])
+        >>> td = belief.clone().set("action", torch.zeros(4, dtype=torch.long))
+        >>> out = model.step(td)
+        >>> out["next", "reward"]
+        tensor([-1., -1., -1., -1.])
+    """
+
+    #: Per-simulation state spec (no batch dims); ``td["state"]`` follows it.
+    state_spec: Composite
+    #: Discrete action spec (no batch dims).
+    action_spec: Categorical
+    #: Observation spec (no batch dims).
+    observation_spec: TensorSpec
+    #: Episode-level known facts; empty for problems without any.
+    task_spec: Composite
+    #: Discount factor ``gamma``.
+    discount: float
+    #: Truncation length of an episode (benchmarks.md section 4c).
+    max_episode_steps: int
+    #: Depth of the default random-rollout leaf value.
+    rollout_depth: int = 10
+    #: Whether :meth:`step` checks values (action range, NaN) as well as shapes.
+    validate_inputs: bool = True
+
+    def __init__(self, *, device: torch.device | str = "cpu", seed: int | None = 0) -> None:
+        self.device = torch.device(device)
+        self.generator = torch.Generator(device=self.device)
+        if seed is not None:
+            self.generator.manual_seed(seed)
+        self.task_spec = Composite(device=self.device)
+
+    # ------------------------------------------------------------------ basic facts
+    @property
+    def num_actions(self) -> int:
+        """Number of discrete actions ``|A|``."""
+        return int(self.action_spec.space.n)
+
+    @property
+    def has_discrete_observations(self) -> bool:
+        """True when the model maps observations to discrete ids (:meth:`observation_key`)."""
+        return type(self)._observation_key is not POMDPModel._observation_key
+
+    @property
+    def name(self) -> str:
+        return type(self).__name__
+
+    def manual_seed(self, seed: int) -> "POMDPModel":
+        """Reseed the model's own generator."""
+        self.generator.manual_seed(int(seed))
+        return self
+
+    def _gen(self, generator: torch.Generator | None) -> torch.Generator:
+        return self.generator if generator is None else generator
+
+    # ------------------------------------------------------------------ device
+    def to(self, device: torch.device | str) -> "POMDPModel":
+        """Move every tensor attribute, spec, module and the generator to ``device``."""
+        device = torch.device(device)
+        if device == self.device:
+            return self
+        state = self.generator.get_state() if self.device.type == device.type else None
+        for key, value in list(vars(self).items()):
+            if isinstance(value, (torch.Tensor, TensorDictBase, TensorSpec, torch.nn.Module)):
+                setattr(self, key, value.to(device))
+        self.device = device
+        seed = int(torch.randint(2**62, (), generator=self.generator).item()) if state is None else None
+        self.generator = torch.Generator(device=device)
+        if state is not None:
+            self.generator.set_state(state)
+        else:
+            self.generator.manual_seed(seed)
+        return self
+
+    # ------------------------------------------------------------------ tasks
+    def sample_task(self, batch_size: int | Sequence[int] = (), generator=None) -> TensorDict:
+        """Draw the episode-level known facts (empty TensorDict if the problem has none)."""
+        batch_size = torch.Size([batch_size] if isinstance(batch_size, int) else batch_size)
+        n = math.prod(batch_size)
+        task = self._sample_task(n, self._gen(generator))
+        return task.reshape(batch_size)
+
+    def _sample_task(self, n: int, generator: torch.Generator) -> TensorDict:
+        return TensorDict({}, batch_size=[n], device=self.device)
+
+    # ------------------------------------------------------------------ belief
+    def initial_belief(
+        self,
+        num_particles: int,
+        *,
+        task: TensorDictBase | None = None,
+        generator: torch.Generator | None = None,
+    ) -> TensorDict:
+        """Sample ``num_particles`` states from the initial belief.
+
+        Returns a TensorDict of batch ``[*task.batch_size, num_particles]`` with key
+        ``"state"``. With ``task=None`` a single task is drawn and shared by all particles.
+        """
+        if not isinstance(num_particles, int) or num_particles < 1:
+            raise ValueError(f"num_particles must be a positive int, got {num_particles!r}")
+        gen = self._gen(generator)
+        if task is None:
+            task = self._sample_task(1, gen)[0]
+        task = task.to(self.device)
+        batch = task.batch_size
+        n_tasks = math.prod(batch)
+        flat_task = task.reshape(n_tasks)
+        # Repeat the task once per particle: one flat call keeps subclasses loop-free.
+        per_particle = flat_task.unsqueeze(1).expand(n_tasks, num_particles).reshape(-1)
+        state = self._initial_belief(n_tasks * num_particles, per_particle, gen)
+        if not isinstance(state, TensorDictBase):
+            raise TypeError(f"{self.name}._initial_belief must return a TensorDict, got {type(state)}")
+        return TensorDict(
+            {"state": state}, batch_size=[n_tasks * num_particles], device=self.device
+        ).reshape(*batch, num_particles)
+
+    @abc.abstractmethod
+    def _initial_belief(self, n: int, task: TensorDict, generator: torch.Generator) -> TensorDict:
+        """Return ``n`` sampled states (a TensorDict of batch ``[n]``); ``task`` has batch ``[n]``."""
+
+    # ------------------------------------------------------------------ dynamics
+    def step(
+        self,
+        td: TensorDictBase,
+        *,
+        generator: torch.Generator | None = None,
+        validate: bool | None = None,
+    ) -> TensorDictBase:
+        """Simulate one step for every row of ``td`` (reads ``"state"``, ``"action"``).
+
+        Writes ``("next", "state")``, ``("next", "observation")``, ``("next", "reward")``
+        and ``("next", "terminated")`` into ``td`` and returns it.
+        """
+        validate = self.validate_inputs if validate is None else validate
+        batch = td.batch_size
+        state = td.get("state", None)
+        action = td.get("action", None)
+        if state is None or action is None:
+            raise KeyError(f"{self.name}.step needs keys 'state' and 'action'; got {list(td.keys())}")
+        check_action(self, action, batch, values=validate)
+        check_state(self, state, batch)
+        n = math.prod(batch)
+        nxt = self._step(state.reshape(n), action.reshape(n), self._gen(generator))
+        td.set("next", nxt.reshape(batch))
+        return td
+
+    @abc.abstractmethod
+    def _step(self, state: TensorDict, action: torch.Tensor, generator: torch.Generator) -> TensorDict:
+        """Return a TensorDict ``[N]`` with ``state``, ``observation``, ``reward``, ``terminated``."""
+
+    def observation_log_prob(
+        self,
+        next_state: TensorDictBase,
+        action: torch.Tensor,
+        observation: torch.Tensor,
+        *,
+        validate: bool | None = None,
+    ) -> torch.Tensor:
+        """``log p(observation | next_state, action)`` for every row (exact or learned)."""
+        validate = self.validate_inputs if validate is None else validate
+        batch = next_state.batch_size
+        check_action(self, action, batch, values=validate)
+        check_observation(self, observation, batch, values=validate)
+        n = math.prod(batch)
+        obs_shape = observation.shape[len(batch):]
+        out = self._observation_log_prob(
+            next_state.reshape(n), action.reshape(n), observation.reshape(n, *obs_shape)
+        )
+        return out.reshape(batch)
+
+    def _observation_log_prob(self, next_state, action, observation) -> torch.Tensor:
+        raise NotImplementedError(f"{self.name} does not provide observation_log_prob")
+
+    def observation_key(self, observation: torch.Tensor) -> torch.Tensor:
+        """Discrete id (``int64``) of each observation; only for discrete-observation models."""
+        if not self.has_discrete_observations:
+            raise NotImplementedError(
+                f"{self.name} has continuous observations: no observation_key (the planner "
+                "uses progressive widening instead)"
+            )
+        event_ndim = len(self.observation_spec.shape)
+        batch = observation.shape[: observation.ndim - event_ndim]
+        n = math.prod(batch)
+        return self._observation_key(observation.reshape(n, *self.observation_spec.shape)).reshape(batch)
+
+    def _observation_key(self, observation: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    @property
+    def num_observation_keys(self) -> int | None:
+        """Number of distinct observation ids, when finite and known (else None)."""
+        return None
+
+    # ------------------------------------------------------------------ heuristics
+    def leaf_value(
+        self,
+        state: TensorDictBase,
+        depth: int | torch.Tensor = 0,
+        *,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """Heuristic value of ``state`` at a search frontier (``float32``, state's batch shape).
+
+        Default: a vectorized uniform-random rollout of :attr:`rollout_depth` steps.
+        """
+        batch = state.batch_size
+        n = math.prod(batch)
+        return self._leaf_value(state.reshape(n), depth, self._gen(generator)).reshape(batch)
+
+    def _leaf_value(self, state: TensorDict, depth, generator: torch.Generator) -> torch.Tensor:
+        return self.random_rollout_value(state, self.rollout_depth, generator)
+
+    def random_rollout_value(self, state: TensorDict, horizon: int, generator: torch.Generator) -> torch.Tensor:
+        """Discounted return of a uniform-random policy for ``horizon`` steps (flat batch)."""
+        n = state.batch_size[0]
+        value = torch.zeros(n, device=self.device)
+        alive = torch.ones(n, dtype=torch.bool, device=self.device)
+        scale = 1.0
+        for _ in range(horizon):  # loop over depth only; every step is batched over N
+            action = torch.randint(self.num_actions, (n,), generator=generator, device=self.device)
+            nxt = self._step(state, action, generator)
+            value = value + scale * nxt["reward"] * alive
+            alive = alive & ~nxt["terminated"]
+            state = nxt["state"]
+            scale *= self.discount
+        return value
+
+    def rejuvenate(
+        self,
+        belief: TensorDictBase,
+        action: torch.Tensor,
+        observation: torch.Tensor,
+        *,
+        prior: TensorDictBase | None = None,
+        generator: torch.Generator | None = None,
+    ) -> TensorDictBase:
+        """The problem's particle rejuvenation after a filter update (default: none).
+
+        ``belief`` has batch ``[B, P]``, ``action`` ``[B]``, ``observation`` ``[B, *obs]``;
+        ``prior`` is the belief before the update (same batch), for problems that redraw
+        from pre-update marginals.
+        """
+        return self._rejuvenate(belief, action, observation, prior, self._gen(generator))
+
+    def _rejuvenate(self, belief, action, observation, prior, generator):
+        return belief
+
+    # ------------------------------------------------------------------ misc
+    def __repr__(self) -> str:
+        return (
+            f"{self.name}(num_actions={self.num_actions}, discount={self.discount}, "
+            f"max_episode_steps={self.max_episode_steps}, device={self.device})"
+        )

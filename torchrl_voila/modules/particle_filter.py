@@ -1,0 +1,189 @@
+"""Batched bootstrap particle filter over any :class:`~torchrl_voila.envs.POMDPModel`.
+
+One update for a ``[B, P]`` belief: propagate every particle with ``model.step`` under the
+executed action, weight by ``model.observation_log_prob`` of the real observation (particles
+that reached a terminal state get weight zero: the real episode went on), resample, then
+apply the problem's own rejuvenation. All of it is batched over ``B`` and ``P``.
+
+Depletion (every weight of a row zero or NaN, i.e. the observation is impossible under all
+particles) never crashes and never yields NaN: the row keeps its propagated particles with
+uniform weights (or, with ``depletion="prior"``, redraws them from the initial belief), and a
+warning is issued once per filter.
+"""
+from __future__ import annotations
+
+import warnings
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from torchrl_voila.envs.model import POMDPModel
+from torchrl_voila.envs.validation import POMDPInputError, check_observation
+
+__all__ = ["ParticleFilter", "systematic_resample", "multinomial_resample", "effective_sample_size"]
+
+
+def effective_sample_size(log_weights: torch.Tensor) -> torch.Tensor:
+    """``1 / sum(w_i^2)`` of the normalised weights along the last dim (0 for an all -inf row)."""
+    w = torch.softmax(log_weights, dim=-1)
+    ess = 1.0 / (w * w).sum(-1)
+    return torch.nan_to_num(ess, nan=0.0)
+
+
+def systematic_resample(weights: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+    """Systematic resampling indices ``[..., P]`` from normalised ``weights`` ``[..., P]``.
+
+    Examples:
+        >>> idx = systematic_resample(torch.tensor([[0.0, 1.0, 0.0, 0.0]]))
+        >>> idx.tolist()
+        [[1, 1, 1, 1]]
+    """
+    *batch, p = weights.shape
+    offset = torch.rand(*batch, 1, generator=generator, device=weights.device, dtype=weights.dtype)
+    positions = (offset + torch.arange(p, device=weights.device, dtype=weights.dtype)) / p
+    cdf = weights.cumsum(-1)
+    cdf = cdf / cdf[..., -1:]  # guard against round-off: the last bin ends exactly at 1
+    return torch.searchsorted(cdf.contiguous(), positions.contiguous()).clamp_(max=p - 1)
+
+
+def multinomial_resample(weights: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+    """Multinomial resampling indices ``[..., P]`` from normalised ``weights`` ``[..., P]``."""
+    *batch, p = weights.shape
+    flat = weights.reshape(-1, p)
+    idx = torch.multinomial(flat, p, replacement=True, generator=generator)
+    return idx.reshape(*batch, p)
+
+
+_RESAMPLERS = {"systematic": systematic_resample, "multinomial": multinomial_resample}
+
+
+class ParticleFilter(TensorDictModuleBase):
+    """Bootstrap particle filter: propagate, weight, resample, rejuvenate.
+
+    As a TensorDict module it reads ``belief_key`` (``[B, P]``), ``action_key`` (``[B]``) and
+    ``observation_key`` (``[B, *obs]``) and writes the updated belief and ``ess_key``
+    (effective sample size before resampling, ``[B]``). :meth:`update` is the same on plain
+    arguments.
+
+    Args:
+        model: the POMDP model.
+        resampling: ``"systematic"`` (default) or ``"multinomial"``.
+        depletion: what a row with no consistent particle falls back to: ``"propagated"``
+            (default; its propagated particles, uniformly weighted) or ``"prior"``
+            (fresh draws from ``model.initial_belief``, needs the episode's task).
+        rejuvenate: apply ``model.rejuvenate`` after resampling.
+
+    Examples:
+        >>> from torchrl_voila.envs.problems import Tiger
+        >>> model = Tiger(seed=0)
+        >>> pf = ParticleFilter(model)
+        >>> belief = model.initial_belief(10_000).unsqueeze(0)        # [B=1, P]
+        >>> listen, hear_left = torch.tensor([0]), torch.tensor([0])
+        >>> belief, ess = pf.update(belief, listen, hear_left)
+        >>> p_left = (belief["state", "tiger"] == 0).float().mean()
+        >>> bool(abs(p_left - 0.85) < 0.02)
+        True
+    """
+
+    def __init__(
+        self,
+        model: POMDPModel,
+        *,
+        resampling: str = "systematic",
+        depletion: str = "propagated",
+        rejuvenate: bool = True,
+        belief_key="belief",
+        action_key="action",
+        observation_key="observation",
+        ess_key="ess",
+    ) -> None:
+        super().__init__()
+        if resampling not in _RESAMPLERS:
+            raise ValueError(f"resampling must be one of {sorted(_RESAMPLERS)}, got {resampling!r}")
+        if depletion not in ("propagated", "prior"):
+            raise ValueError(f"depletion must be 'propagated' or 'prior', got {depletion!r}")
+        self.model = model
+        self.resampling = resampling
+        self.depletion = depletion
+        self.apply_rejuvenation = rejuvenate
+        self.in_keys = [belief_key, action_key, observation_key]
+        self.out_keys = [belief_key, ess_key]
+        self._warned = False
+        self.num_depleted = 0
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        belief_key, action_key, observation_key = self.in_keys
+        belief, ess = self.update(
+            tensordict.get(belief_key), tensordict.get(action_key), tensordict.get(observation_key)
+        )
+        tensordict.set(belief_key, belief)
+        tensordict.set(self.out_keys[1], ess)
+        return tensordict
+
+    def update(
+        self,
+        belief: TensorDictBase,
+        action: torch.Tensor,
+        observation: torch.Tensor,
+        *,
+        task: TensorDictBase | None = None,
+        generator: torch.Generator | None = None,
+    ) -> tuple[TensorDictBase, torch.Tensor]:
+        """Filter ``belief`` (``[B, P]``) with ``action`` (``[B]``) and ``observation``.
+
+        Returns the new belief (same batch) and the effective sample size ``[B]`` of the
+        importance weights.
+        """
+        model = self.model
+        if belief.batch_dims != 2:
+            raise POMDPInputError(f"belief must have batch dims [B, P], got {tuple(belief.batch_size)}")
+        b, p = belief.batch_size
+        if action.shape != (b,):
+            raise POMDPInputError(f"action must have shape ({b},) for a belief of batch {(b, p)}, got {tuple(action.shape)}")
+        check_observation(model, observation, torch.Size([b]))
+        gen = model._gen(generator)
+
+        td = TensorDict(
+            {"state": belief["state"], "action": action.unsqueeze(1).expand(b, p)},
+            batch_size=[b, p],
+            device=belief.device,
+        )
+        nxt = model.step(td, generator=gen, validate=False)["next"]
+        obs = observation.unsqueeze(1).expand(b, p, *observation.shape[1:])
+        log_w = model.observation_log_prob(nxt["state"], td["action"], obs, validate=False).float()
+        log_w = torch.nan_to_num(log_w, nan=-torch.inf)
+        log_w = log_w.masked_fill(nxt["terminated"], -torch.inf)
+
+        depleted = ~torch.isfinite(log_w).any(-1)  # [B]
+        if depleted.any():
+            self.num_depleted += int(depleted.sum())
+            if not self._warned:
+                warnings.warn(
+                    f"ParticleFilter({model.name}): particle depletion in {int(depleted.sum())} of {b} "
+                    f"beliefs (observation impossible under every particle); recovering with "
+                    f"{self.depletion!r} particles. This warning is shown once.",
+                    RuntimeWarning,
+                    stacklevel=2,
+                )
+                self._warned = True
+            # Uniform over the non-terminal propagated particles, or over all if none is.
+            fallback = torch.where(nxt["terminated"], -torch.inf, 0.0)
+            fallback = torch.where(torch.isfinite(fallback).any(-1, keepdim=True), fallback, 0.0)
+            log_w = torch.where(depleted.unsqueeze(-1), fallback, log_w)
+
+        ess = effective_sample_size(log_w)
+        weights = torch.softmax(log_w, dim=-1)
+        idx = _RESAMPLERS[self.resampling](weights, gen)
+        rows = torch.arange(b, device=idx.device).unsqueeze(1)
+        new_state = nxt["state"][rows, idx]
+        new_belief = TensorDict({"state": new_state}, batch_size=belief.batch_size, device=belief.device)
+
+        if depleted.any() and self.depletion == "prior":
+            fresh = model.initial_belief(p, task=task[depleted] if task is not None else None, generator=gen)
+            if fresh.batch_dims == 1:
+                fresh = fresh.unsqueeze(0).expand(int(depleted.sum()), p)
+            new_belief[depleted] = fresh
+        if self.apply_rejuvenation:
+            new_belief = model.rejuvenate(new_belief, action, observation, prior=belief, generator=gen)
+        return new_belief, ess
