@@ -249,6 +249,18 @@ class POMDPModel(abc.ABC):
         """Number of distinct observation ids, when finite and known (else None)."""
         return None
 
+    def is_success(self, state: TensorDictBase) -> torch.Tensor:
+        """Whether reaching ``state`` as a terminal state counts as task success (``bool``).
+
+        Default: every terminal state is a success (Navigation's goal, MARS's exit); problems
+        with failing terminals (FloorPositioning's wrong goal) override :meth:`_is_success`.
+        """
+        batch = state.batch_size
+        return self._is_success(state.reshape(math.prod(batch))).reshape(batch)
+
+    def _is_success(self, state: TensorDict) -> torch.Tensor:
+        return torch.ones(state.batch_size[0], dtype=torch.bool, device=self.device)
+
     # ------------------------------------------------------------------ heuristics
     def leaf_value(
         self,
