@@ -249,6 +249,18 @@ class POMDPModel(abc.ABC):
         """Number of distinct observation ids, when finite and known (else None)."""
         return None
 
+    def reward_and_termination(
+        self, state: TensorDictBase, action: torch.Tensor, next_state: TensorDictBase
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The task's reward ``float32[N]`` and termination ``bool[N]`` as known functions of
+        ``(state, action, next_state)`` (flat batch ``[N]``).
+
+        Optional: problems that provide it can be learned by
+        :class:`~torchrl_voila.envs.learned.LearnedPOMDPModel`, which learns dynamics and
+        observations but takes rewards and terminals from the task.
+        """
+        raise NotImplementedError(f"{self.name} does not expose reward_and_termination")
+
     def is_success(self, state: TensorDictBase) -> torch.Tensor:
         """Whether reaching ``state`` as a terminal state counts as task success (``bool``).
 
