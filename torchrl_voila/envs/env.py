@@ -170,9 +170,11 @@ class POMDPEnv(EnvBase):
         self._observation = out["observation"].reshape(tuple(self.batch_size) + tuple(self.model.observation_spec.shape))
         self._step_count = self._step_count + 1
         shape = (*self.batch_size, 1)
-        terminated = out["terminated"].reshape(shape)
+        # Copies: a model may return a state tensor as its reward or terminal flag (RockSample's
+        # "exited"), and a later partial reset writes into the hidden state in place.
+        terminated = out["terminated"].reshape(shape).clone()
         truncated = (self._step_count >= self.model.max_episode_steps).reshape(shape) & ~terminated
-        return self._output(out["reward"].reshape(shape).float(), terminated, truncated)
+        return self._output(out["reward"].reshape(shape).float().clone(), terminated, truncated)
 
     def _set_seed(self, seed: int | None) -> None:
         self._generator.manual_seed(0 if seed is None else int(seed))

@@ -145,5 +145,6 @@ class BeliefPolicy(TensorDictModuleBase):
         tensordict.set(self.action_key, action.reshape(out_shape).to(tensordict.device))
         tensordict.set("ess", ess.reshape(out_shape).to(tensordict.device))
         for key, value in info.items():
-            tensordict.set(key, value.reshape(*out_shape, *value.shape[1:]).to(tensordict.device))
+            # One tuple argument: ``reshape()`` with no argument fails for an unbatched env.
+            tensordict.set(key, value.reshape(tuple(out_shape) + tuple(value.shape[1:])).to(tensordict.device))
         return tensordict

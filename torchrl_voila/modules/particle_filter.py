@@ -63,7 +63,8 @@ class ParticleFilter(TensorDictModuleBase):
 
     As a TensorDict module it reads ``belief_key`` (``[B, P]``), ``action_key`` (``[B]``) and
     ``observation_key`` (``[B, *obs]``) and writes the updated belief and ``ess_key``
-    (effective sample size before resampling, ``[B]``). :meth:`update` is the same on plain
+    (effective sample size of the importance weights before resampling, ``[B]``; 0 for a
+    depleted row). :meth:`update` is the same on plain
     arguments.
 
     Args:
@@ -152,9 +153,13 @@ class ParticleFilter(TensorDictModuleBase):
         nxt = model.step(td, generator=gen, validate=False)["next"]
         obs = observation.unsqueeze(1).expand(b, p, *observation.shape[1:])
         log_w = model.observation_log_prob(nxt["state"], td["action"], obs, validate=False).float()
-        log_w = torch.nan_to_num(log_w, nan=-torch.inf)
+        # NaN means "impossible" too; neginf must stay -inf (nan_to_num's default would make
+        # it finite, and then a depleted row would go unnoticed).
+        log_w = torch.nan_to_num(log_w, nan=-torch.inf, neginf=-torch.inf)
         log_w = log_w.masked_fill(nxt["terminated"], -torch.inf)
 
+        # ESS of the real importance weights: 0 for a depleted row, before any fallback.
+        ess = effective_sample_size(log_w)
         depleted = ~torch.isfinite(log_w).any(-1)  # [B]
         if depleted.any():
             self.num_depleted += int(depleted.sum())
@@ -172,7 +177,6 @@ class ParticleFilter(TensorDictModuleBase):
             fallback = torch.where(torch.isfinite(fallback).any(-1, keepdim=True), fallback, 0.0)
             log_w = torch.where(depleted.unsqueeze(-1), fallback, log_w)
 
-        ess = effective_sample_size(log_w)
         weights = torch.softmax(log_w, dim=-1)
         idx = _RESAMPLERS[self.resampling](weights, gen)
         rows = torch.arange(b, device=idx.device).unsqueeze(1)

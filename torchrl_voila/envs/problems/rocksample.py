@@ -1,0 +1,291 @@
+"""RockSample(n, k) (Smith & Simmons 2004), in the DESPOT / POMCP version of benchmarks.md section 3.
+
+A rover on an ``n x n`` grid knows where ``k`` rocks lie but not which are good. Coordinates
+are ``(x, y)``: x is the column (EAST = x+1, the exit edge is x = n-1), y the row
+(NORTH = y+1). Actions (DESPOT numbering): 0 NORTH, 1 EAST, 2 SOUTH, 3 WEST, 4 SAMPLE,
+``5 + i`` CHECK rock i. Observations: 0 BAD, 1 GOOD, 2 NONE (NONE after every non-CHECK action).
+
+* Moves are deterministic. EAST from x = n-1 pays +10 and ends the episode (the absorbing
+  ``exited`` state); NORTH/SOUTH/WEST off the grid pay -100 and leave the rover in place.
+* SAMPLE on a rock pays +10 if it is good (it then turns bad) and -10 if bad; elsewhere -100.
+* CHECK i pays 0, does not move, and reports rock i's true state with probability
+  ``eff = 0.5 * (1 + 2 ** (-d / half_efficiency_distance))``, d the Euclidean rover-rock distance.
+* Initial belief: rover at the start cell, each rock good independently w.p. 0.5.
+
+Layouts: (7, 8) and (11, 11) use the standard ones of the table in benchmarks.md. Any other
+size starts at ``(0, n // 2)`` and draws ``k`` distinct rock cells uniformly over the grid (the
+start cell is not excluded) from a generator seeded with the model's seed: the
+layout is fixed for the model's lifetime and known to the planner, so it is a model attribute
+(:attr:`RockSample.rock_positions`), not a per-episode task.
+"""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict
+from torchrl.data import Binary, Categorical, Composite
+
+from torchrl_voila.envs.model import POMDPModel
+
+__all__ = ["RockSample"]
+
+NORTH, EAST, SOUTH, WEST, SAMPLE = 0, 1, 2, 3, 4
+FIRST_CHECK = 5
+BAD, GOOD, NONE = 0, 1, 2
+
+EXIT_REWARD = 10.0
+ILLEGAL_REWARD = -100.0
+GOOD_ROCK_REWARD = 10.0
+BAD_ROCK_REWARD = -10.0
+
+#: Standard layouts (benchmarks.md section 3): size -> (start (x, y), rock cells (x, y)).
+STANDARD_LAYOUTS = {
+    (7, 8): ((0, 3), ((2, 0), (0, 1), (3, 1), (6, 3), (2, 4), (3, 4), (5, 5), (1, 6))),
+    (11, 11): (
+        (0, 5),
+        ((0, 3), (0, 7), (1, 8), (2, 4), (3, 3), (3, 8), (4, 3), (5, 8), (6, 1), (9, 3), (9, 9)),
+    ),
+}
+
+
+class RockSample(POMDPModel):
+    """The RockSample(n, k) problem.
+
+    State keys: ``"position"`` (``int64[2]``, the rover's ``(x, y)``), ``"rocks"``
+    (``bool[k]``, True = good) and ``"exited"`` (``bool``, the absorbing terminal state;
+    stepping it gives reward 0, observation NONE, ``terminated=True``).
+
+    Args:
+        n: grid side.
+        k: number of rocks.
+        discount: discount factor (DESPOT default 0.95).
+        max_episode_steps: truncation length (DESPOT ``sim_len`` 90).
+        half_efficiency_distance: distance at which a CHECK is right with probability 0.75.
+        device: where the model's tensors live.
+        seed: seed of the model's generator; for non-standard sizes also of the rock layout.
+
+    Examples:
+        >>> model = RockSample(7, 8)
+        >>> model.num_actions, model.start.tolist(), model.rock_positions[0].tolist()
+        (13, [0, 3], [2, 0])
+        >>> belief = model.initial_belief(4)
+        >>> belief["state", "position"].tolist()
+        [[0, 3], [0, 3], [0, 3], [0, 3]]
+        >>> td = belief.set("action", torch.full((4,), 3))   # WEST off the grid
+        >>> model.step(td)["next", "reward"]
+        tensor([-100., -100., -100., -100.])
+        >>> empty = belief["state"].clone().set("rocks", torch.zeros(4, 8, dtype=torch.bool))
+        >>> round(float(model.leaf_value(empty)[0]), 4)   # walk east and exit: 10 * 0.95 ** 6
+        7.3509
+    """
+
+    def __init__(
+        self,
+        n: int = 7,
+        k: int = 8,
+        discount: float = 0.95,
+        max_episode_steps: int = 90,
+        *,
+        half_efficiency_distance: float = 20.0,
+        device="cpu",
+        seed: int | None = 0,
+    ) -> None:
+        super().__init__(device=device, seed=seed)
+        n, k = int(n), int(k)
+        if n < 1:
+            raise ValueError(f"RockSample: n must be >= 1, got {n}")
+        if not 1 <= k <= n * n:
+            raise ValueError(f"RockSample: k must lie in [1, n*n = {n * n}], got {k}")
+        if half_efficiency_distance <= 0:
+            raise ValueError(f"half_efficiency_distance must be > 0, got {half_efficiency_distance}")
+        self.n, self.k = n, k
+        self.discount = float(discount)
+        self.max_episode_steps = int(max_episode_steps)
+        self.half_efficiency_distance = float(half_efficiency_distance)
+
+        if (n, k) in STANDARD_LAYOUTS:
+            start, rocks = STANDARD_LAYOUTS[(n, k)]
+            start, rocks = torch.tensor(start), torch.tensor(rocks)
+        else:
+            # A private CPU generator: the layout depends only on the seed, not on the device
+            # or on how much of the model's own stream was consumed.
+            layout_gen = torch.Generator().manual_seed(self.generator.initial_seed())
+            cells = torch.randperm(n * n, generator=layout_gen)[:k]
+            start = torch.tensor([0, n // 2])
+            rocks = torch.stack([cells // n, cells % n], dim=-1)
+        #: Start cell ``(x, y)``, ``int64[2]``.
+        self.start = start.long().to(self.device)
+        #: Rock cells ``(x, y)``, ``int64[k, 2]``.
+        self.rock_positions = rocks.long().to(self.device)
+        # Cell -> rock id (-1 for none), indexed by x * n + y: SAMPLE looks its rock up in O(1).
+        rock_at_cell = torch.full((n * n,), -1, dtype=torch.long)
+        rock_at_cell[rocks[:, 0] * n + rocks[:, 1]] = torch.arange(k)
+        self.rock_at_cell = rock_at_cell.to(self.device)
+        # (dx, dy) of every action: the four moves, zero for SAMPLE and the CHECKs.
+        move_delta = torch.zeros(FIRST_CHECK + k, 2, dtype=torch.long)
+        move_delta[[NORTH, EAST, SOUTH, WEST]] = torch.tensor([[0, 1], [1, 0], [0, -1], [-1, 0]])
+        self._move_delta = move_delta.to(self.device)
+        # Leaf-heuristic tables (int32: small, and fast on CPU and CUDA).
+        rock_xy = self.rock_positions.to(torch.int32)
+        self._rock_xy = rock_xy
+        self._rock_x = rock_xy[:, 0].float()
+        self._rock_ids = torch.arange(k, dtype=torch.int32, device=self.device)
+        between = (rock_xy.unsqueeze(1) - rock_xy.unsqueeze(0)).abs().sum(-1, dtype=torch.int32)
+        self._rock_to_rock_key = between * k + self._rock_ids
+        self._no_rock_key = torch.tensor(2 * n * k + k, dtype=torch.int32, device=self.device)
+
+        dev = self.device
+        self.state_spec = Composite(
+            position=Categorical(n, shape=(2,), device=dev),
+            rocks=Binary(n=k, shape=(k,), device=dev, dtype=torch.bool),
+            exited=Categorical(2, shape=(), device=dev, dtype=torch.bool),
+            device=dev,
+        )
+        self.action_spec = Categorical(FIRST_CHECK + k, shape=(), device=dev)
+        self.observation_spec = Categorical(3, shape=(), device=dev)
+
+    @property
+    def name(self) -> str:
+        return f"RockSample({self.n},{self.k})"
+
+    # ------------------------------------------------------------------ belief
+    def _initial_belief(self, n, task, generator):
+        dev = self.device
+        rocks = torch.rand(n, self.k, generator=generator, device=dev) < 0.5
+        return TensorDict(
+            {
+                "position": self.start.expand(n, 2).clone(),
+                "rocks": rocks,
+                "exited": torch.zeros(n, dtype=torch.bool, device=dev),
+            },
+            batch_size=[n],
+            device=dev,
+        )
+
+    # ------------------------------------------------------------------ dynamics
+    def check_efficiency(self, position: torch.Tensor, rock: torch.Tensor) -> torch.Tensor:
+        """Probability that CHECK ``rock`` (``int64[N]``) from ``position`` (``[N, 2]``) is right."""
+        delta = (self.rock_positions[rock] - position).float()
+        distance = delta.square().sum(-1).sqrt()
+        return 0.5 * (1.0 + torch.exp2(-distance / self.half_efficiency_distance))
+
+    def _transition(self, state, action):
+        """Deterministic part of a step: ``(next_state, reward, terminated)`` on a flat batch."""
+        position, rocks, exited = state["position"], state["rocks"], state["exited"]
+        x, y = position[:, 0], position[:, 1]
+        # Where each action would take the rover; leaving the grid is the exit (EAST) or illegal.
+        target = position + self._move_delta[action]
+        outside = ((target < 0) | (target >= self.n)).any(-1)
+        leaves = outside & (action == EAST)
+        off_grid = outside & ~leaves
+        next_position = torch.where((outside | exited).unsqueeze(-1), position, target)
+
+        rock = self.rock_at_cell[x * self.n + y]  # -1 where the rover is on no rock
+        sampling = (action == SAMPLE) & ~exited
+        on_rock = rock >= 0
+        rock_index = rock.clamp(min=0)
+        rows = torch.arange(action.shape[0], device=self.device)
+        rock_bit = rocks[rows, rock_index]
+        rock_good = rock_bit & on_rock
+        # SAMPLE turns a good rock bad (a bad one stays bad): one write per row.
+        next_rocks = rocks.clone()
+        next_rocks[rows, rock_index] = rock_bit & ~(sampling & on_rock)
+
+        reward = torch.zeros(action.shape[0], device=self.device)
+        reward = torch.where(off_grid, ILLEGAL_REWARD, reward)
+        reward = torch.where(leaves, EXIT_REWARD, reward)
+        sample_reward = torch.where(
+            on_rock, torch.where(rock_good, GOOD_ROCK_REWARD, BAD_ROCK_REWARD), ILLEGAL_REWARD
+        )
+        reward = torch.where(sampling, sample_reward, reward)
+        reward = torch.where(exited, 0.0, reward)
+        next_exited = exited | leaves
+        next_state = TensorDict(
+            {"position": next_position, "rocks": next_rocks, "exited": next_exited},
+            batch_size=state.batch_size,
+            device=self.device,
+        )
+        # A separate tensor: callers may write into the state in place.
+        return next_state, reward, next_exited.clone()
+
+    def _step(self, state, action, generator):
+        n = action.shape[0]
+        next_state, reward, terminated = self._transition(state, action)
+        checking = (action >= FIRST_CHECK) & ~state["exited"]
+        rock = (action - FIRST_CHECK).clamp(0, self.k - 1)
+        truth = next_state["rocks"].gather(1, rock.unsqueeze(1)).squeeze(1).long()  # 1 GOOD, 0 BAD
+        correct = torch.rand(n, generator=generator, device=self.device) < self.check_efficiency(
+            next_state["position"], rock
+        )
+        reading = torch.where(correct, truth, 1 - truth)
+        observation = torch.where(checking, reading, torch.full_like(reading, NONE))
+        return TensorDict(
+            {"state": next_state, "observation": observation, "reward": reward, "terminated": terminated},
+            batch_size=[n],
+            device=self.device,
+        )
+
+    def reward_and_termination(self, state, action, next_state):
+        """Reward of ``(state, action)`` and whether ``next_state`` is the exited state."""
+        _, reward, _ = self._transition(state, action)
+        return reward, next_state["exited"].clone()
+
+    def _observation_log_prob(self, next_state, action, observation):
+        # A CHECK (from a non-exited state; CHECK does not move, so next_state is on the map)
+        # reports the rock bit of next_state w.p. eff; every other action reports NONE.
+        checking = (action >= FIRST_CHECK) & ~next_state["exited"]
+        rock = (action - FIRST_CHECK).clamp(0, self.k - 1)
+        truth = next_state["rocks"].gather(1, rock.unsqueeze(1)).squeeze(1).long()
+        eff = self.check_efficiency(next_state["position"], rock)
+        p_check = torch.where(observation == truth, eff, 1.0 - eff) * (observation != NONE)
+        p_none = (observation == NONE).float()
+        return torch.where(checking, p_check, p_none).log()
+
+    def _observation_key(self, observation):
+        return observation.long()
+
+    @property
+    def num_observation_keys(self) -> int:
+        return 3
+
+    # ------------------------------------------------------------------ heuristic
+    def _leaf_value(self, state, depth, generator):
+        """Greedy full-information tour ("APPROX" in DESPOT), best truncation.
+
+        In a particle the rock states are known, so the rover can follow this executable
+        policy: repeatedly walk (Manhattan) to the nearest remaining good rock and sample it;
+        at some point walk east and exit. Its discounted return is computed for every
+        stopping point ``j = 0..k`` (exit right after the j-th greedy pick) and the best one
+        is taken. It is the exact return of a feasible policy when the rock states are
+        known: never below walking east at once (DESPOT's "EAST" lower bound), never above
+        the fully observable optimum ("MDP" upper bound). Against the POMDP value it is
+        optimistic by the value of the information it takes for granted and pessimistic
+        where the greedy order is suboptimal. Exited states are worth 0. ``depth`` is not
+        used: the value counts from the leaf onwards.
+        """
+        gamma, k = self.discount, self.k
+        last = self.n - 1
+        position = state["position"].to(torch.int32)
+        remaining = state["rocks"].clone()
+        # Tie-break keys distance * k + rock id (unique per row, so the nearest rock is the same
+        # on every device): from the rover's cell now, and from rock to rock after each pick.
+        distance = (self._rock_xy - position.unsqueeze(1)).abs().sum(-1, dtype=torch.int32)  # [N, k]
+        key = distance * k + self._rock_ids
+        x = position[:, 0].float()
+        elapsed = torch.zeros_like(x)  # steps taken so far in the tour
+        collected = torch.zeros_like(x)  # discounted rock rewards so far
+        best = EXIT_REWARD * gamma ** (last - x)  # j = 0: exit at once
+        # Loop over picks only (at most k; no early exit, which would cost a device sync per
+        # pick and rarely triggers on a large batch); every pick is batched over N.
+        for _ in range(k):
+            nearest_key = torch.where(remaining, key, self._no_rock_key).amin(-1)
+            has_rock = nearest_key < self._no_rock_key
+            nearest = torch.where(has_rock, nearest_key % k, 0).long()
+            walk = (nearest_key // k).float()
+            # Walk `walk` steps, then SAMPLE (+10) on step `elapsed + walk`.
+            collected = torch.where(has_rock, collected + GOOD_ROCK_REWARD * gamma ** (elapsed + walk), collected)
+            elapsed = torch.where(has_rock, elapsed + walk + 1.0, elapsed)
+            x = torch.where(has_rock, self._rock_x[nearest], x)
+            remaining &= self._rock_ids != nearest.unsqueeze(1)  # rows without a rock have none left
+            key = self._rock_to_rock_key[nearest]
+            best = torch.maximum(best, collected + EXIT_REWARD * gamma ** (elapsed + last - x))
+        return torch.where(state["exited"], 0.0, best)
