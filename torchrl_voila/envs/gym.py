@@ -47,7 +47,8 @@ def spec_to_space(spec: TensorSpec) -> spaces.Space:
     info = torch.iinfo(spec.dtype) if spec.dtype != torch.bool else None
     if info is None:
         return spaces.MultiBinary(list(spec.shape))
-    return spaces.Box(info.min, info.max, shape=tuple(spec.shape), dtype=np.int64)
+    dtype = np.dtype(str(spec.dtype).removeprefix("torch."))
+    return spaces.Box(info.min, info.max, shape=tuple(spec.shape), dtype=dtype)
 
 
 class POMDPGymEnv(gymnasium.Env):
