@@ -6,8 +6,29 @@ from torchrl_voila.modules.particle_filter import (
     systematic_resample,
 )
 from torchrl_voila.modules.belief_policy import BeliefPolicy
+from torchrl_voila.modules.networks import (
+    ConditionalMLP,
+    Denoiser,
+    FeatureNormalizer,
+    Generator,
+    LikelihoodModel,
+    sinusoidal_embedding,
+)
+from torchrl_voila.modules.diffusion import NoiseSchedule, ode_sample
+from torchrl_voila.modules.autoencoder import ImageAutoencoder, ImageDecoder, ImageEncoder
 
 __all__ = [
+    "ConditionalMLP",
+    "Denoiser",
+    "FeatureNormalizer",
+    "Generator",
+    "ImageAutoencoder",
+    "ImageDecoder",
+    "ImageEncoder",
+    "LikelihoodModel",
+    "NoiseSchedule",
+    "ode_sample",
+    "sinusoidal_embedding",
     "BeliefPolicy",
     "ParticleFilter",
     "effective_sample_size",

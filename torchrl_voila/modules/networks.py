@@ -1,0 +1,528 @@
+"""The MLPs of VOiLA's learned POMDP model (paper section III-B-2).
+
+All four networks share one trunk, :class:`ConditionalMLP`: an MLP on a main input ``x``
+conditioned on a continuous vector ``cond``, a discrete action and optionally a diffusion time.
+The first layer is a sum of per-input projections (an action embedding plays the role of the
+one-hot columns of a concatenating layer, so the two are the same function class); keeping the
+projections apart lets :meth:`LikelihoodModel.pairwise_logits` score all ``N x M`` tuples of a
+batch without materialising ``N x M`` concatenated inputs.
+
+- :class:`Denoiser`: ``v_hat(x_t, t, cond, a)``, the v-prediction diffusion network (T: sample
+  ``s'``, cond ``s``; Z: sample ``o``, cond ``s'``).
+- :class:`Generator`: the distilled one-pass sampler ``f(cond, a, omega)``, ``omega ~ N(0, I)``
+  (the paper's ``f_T(s, a, omega_T)`` and ``f_Z(s', a, omega_Z)``).
+- :class:`LikelihoodModel`: the unnormalised log-likelihood ``l(s', a, o)``.
+
+Every network stores per-feature standardisation statistics (:class:`FeatureNormalizer`,
+identity until :meth:`fit_normalization` is called): inputs and outputs are in data units, the
+networks work in standardised units, and the statistics travel in the ``state_dict``.
+Each has :meth:`as_module` to wrap it in a :class:`~tensordict.nn.TensorDictModule`.
+"""
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import torch
+from tensordict.nn import TensorDictModule
+from torch import nn
+
+from torchrl_voila.envs.validation import POMDPInputError, check_action
+
+__all__ = [
+    "ConditionalMLP",
+    "Denoiser",
+    "FeatureNormalizer",
+    "Generator",
+    "LikelihoodModel",
+    "sinusoidal_embedding",
+]
+
+
+def sinusoidal_embedding(t: torch.Tensor, dim: int, max_frequency: float = 1000.0) -> torch.Tensor:
+    """Sin/cos features ``[*t.shape, dim]`` of a diffusion time ``t`` in ``[0, 1]``.
+
+    Frequencies are geometric from 1 to ``max_frequency`` so both coarse and fine changes of
+    ``t`` are visible to the network.
+
+    Examples:
+        >>> sinusoidal_embedding(torch.tensor([0.0, 0.5]), 8).shape
+        torch.Size([2, 8])
+    """
+    if dim <= 0 or dim % 2:
+        raise ValueError(f"time embedding dim must be a positive even number, got {dim}")
+    half = dim // 2
+    frequencies = torch.exp(
+        torch.linspace(0.0, math.log(max_frequency), half, device=t.device, dtype=t.dtype)
+    )
+    angles = t.unsqueeze(-1) * frequencies
+    return torch.cat([torch.sin(angles), torch.cos(angles)], dim=-1)
+
+
+def _check_features(owner: str, name: str, value, batch: torch.Size, dim: int) -> None:
+    """Shape/dtype check of a feature tensor ``[*batch, dim]`` (one place for the networks)."""
+    if not isinstance(value, torch.Tensor):
+        raise POMDPInputError(f"{owner}: {name} must be a torch.Tensor, got {type(value).__name__}")
+    if not value.dtype.is_floating_point:
+        raise POMDPInputError(f"{owner}: {name} must be a floating-point tensor, got dtype {value.dtype}")
+    expected = torch.Size(batch) + (dim,)
+    if value.shape != expected:
+        raise POMDPInputError(
+            f"{owner}: {name} has shape {tuple(value.shape)}, expected {tuple(expected)} "
+            f"(batch {tuple(batch)} + feature dim {dim})"
+        )
+
+
+class _hybridmethod:
+    """A method that works on the class (build, then wrap) and on an instance (wrap)."""
+
+    def __init__(self, func):
+        self.func = func
+
+    def __get__(self, obj, owner):
+        def bound(*args, **kwargs):
+            return self.func(owner, obj, *args, **kwargs)
+
+        bound.__doc__ = self.func.__doc__
+        bound.__name__ = self.func.__name__
+        return bound
+
+
+class _Wrappable(nn.Module):
+    """Shared :meth:`as_module` and input checks of the VOiLA networks."""
+
+    #: Default TensorDict keys of :meth:`as_module`; subclasses override.
+    default_in_keys: tuple = ()
+    default_out_keys: tuple = ()
+    #: Range-check action ids (reads values: a device sync on CUDA; hot paths may turn it off).
+    check_input_values: bool = True
+
+    @property
+    def name(self) -> str:  # read by the shared validation helpers
+        return type(self).__name__
+
+    @_hybridmethod
+    def as_module(
+        cls,
+        self,
+        *args,
+        in_keys: Sequence | None = None,
+        out_keys: Sequence | None = None,
+        **kwargs,
+    ) -> TensorDictModule:
+        """Wrap in a :class:`~tensordict.nn.TensorDictModule` reading ``in_keys``, writing ``out_keys``.
+
+        On an instance it wraps that network; on the class, ``args``/``kwargs`` build a new one.
+        ``in_keys`` are matched positionally to :meth:`forward`'s arguments.
+        """
+        if self is None:
+            self = cls(*args, **kwargs)
+        elif args or kwargs:
+            raise TypeError(f"{cls.__name__}.as_module on an instance takes only in_keys/out_keys")
+        in_keys = list(self.default_in_keys if in_keys is None else in_keys)
+        out_keys = list(self.default_out_keys if out_keys is None else out_keys)
+        if len(in_keys) != len(self.default_in_keys):
+            raise ValueError(
+                f"{cls.__name__}.as_module needs {len(self.default_in_keys)} in_keys "
+                f"(for {list(self.default_in_keys)}), got {in_keys}"
+            )
+        if len(out_keys) != 1:
+            raise ValueError(f"{cls.__name__}.as_module needs exactly one out_key, got {out_keys}")
+        return TensorDictModule(self, in_keys=in_keys, out_keys=out_keys)
+
+    def _normalize_cond(self, cond):
+        """Standardise ``cond`` with ``self.cond_normalizer`` (``None`` when there is no condition)."""
+        return self.cond_normalizer.normalize(cond) if self.cond_dim else None
+
+    def _check_action(self, action, batch: torch.Size | None = None) -> torch.Size:
+        if not isinstance(action, torch.Tensor):
+            raise POMDPInputError(f"{self.name}: action must be a torch.Tensor, got {type(action).__name__}")
+        batch = action.shape if batch is None else batch
+        check_action(self, action, batch, values=self.check_input_values)
+        return batch
+
+
+class FeatureNormalizer(nn.Module):
+    """Per-feature standardisation ``(x - loc) / scale`` with statistics kept as buffers.
+
+    Identity until :meth:`fit`; features that are constant in the data keep scale 1 (so they
+    are centred, never blown up).
+
+    Examples:
+        >>> norm = FeatureNormalizer(2).fit(torch.tensor([[0.0, 5.0], [2.0, 5.0]]))
+        >>> norm.normalize(torch.tensor([[2.0, 5.0]])).tolist()
+        [[1.0, 0.0]]
+        >>> norm.denormalize(torch.tensor([[1.0, 0.0]])).tolist()
+        [[2.0, 5.0]]
+    """
+
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        self.dim = int(dim)
+        self.register_buffer("loc", torch.zeros(self.dim))
+        self.register_buffer("scale", torch.ones(self.dim))
+
+    @torch.no_grad()
+    def fit(self, data: torch.Tensor) -> "FeatureNormalizer":
+        """Set ``loc``/``scale`` to the mean/std of ``data`` ``[..., dim]``; returns ``self``."""
+        if data.shape[-1] != self.dim or data.numel() == 0:
+            raise POMDPInputError(
+                f"FeatureNormalizer: data must be a non-empty [..., {self.dim}] tensor, got shape {tuple(data.shape)}"
+            )
+        flat = data.detach().reshape(-1, self.dim).to(self.loc.device, torch.float64)
+        if not torch.isfinite(flat).all():
+            raise POMDPInputError("FeatureNormalizer: data contains NaN or infinite values")
+        std = flat.std(0, unbiased=False)
+        self.loc.copy_(flat.mean(0))
+        self.scale.copy_(torch.where(std > 1e-6, std, torch.ones_like(std)))
+        return self
+
+    def normalize(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.loc) / self.scale
+
+    def denormalize(self, z: torch.Tensor) -> torch.Tensor:
+        return z * self.scale + self.loc
+
+
+class ConditionalMLP(_Wrappable):
+    """MLP ``y = g(x, cond, a[, t])``: the common trunk of every VOiLA network.
+
+    Layer 1 is ``W_x x + W_c cond + E[a] (+ W_t emb(t))`` (the action embedding ``E`` is the
+    per-action bias); then ``num_layers - 1`` hidden ``SiLU -> Linear`` layers and a linear
+    output. Inputs may carry any leading batch shape (the action's shape).
+
+    Args:
+        in_dim: size of the main input ``x`` (0 for none).
+        out_dim: output size.
+        num_actions: number of discrete actions.
+        cond_dim: size of the conditioning vector (0 for none).
+        hidden_dim: width of the hidden layers.
+        num_layers: number of hidden layers (>= 1).
+        time_embedding_dim: size of the sinusoidal embedding of ``t`` (0: no time input).
+
+    Examples:
+        >>> net = ConditionalMLP(2, 3, num_actions=4, cond_dim=5, hidden_dim=16)
+        >>> net(torch.randn(7, 2), torch.randn(7, 5), torch.randint(4, (7,))).shape
+        torch.Size([7, 3])
+    """
+
+    default_out_keys = ("output",)
+
+    @property
+    def default_in_keys(self) -> tuple:  # forward's arguments: t only when time-conditioned
+        return ("x", "cond", "action") + (("time",) if self.time_embedding_dim else ())
+
+    def __init__(
+        self,
+        in_dim: int,
+        out_dim: int,
+        *,
+        num_actions: int,
+        cond_dim: int,
+        hidden_dim: int = 256,
+        num_layers: int = 3,
+        time_embedding_dim: int = 0,
+    ) -> None:
+        super().__init__()
+        for arg, value, low in (
+            ("in_dim", in_dim, 0),
+            ("out_dim", out_dim, 1),
+            ("num_actions", num_actions, 1),
+            ("cond_dim", cond_dim, 0),
+            ("hidden_dim", hidden_dim, 1),
+            ("num_layers", num_layers, 1),
+            ("time_embedding_dim", time_embedding_dim, 0),
+        ):
+            if int(value) != value or value < low:
+                raise ValueError(f"ConditionalMLP: {arg} must be an integer >= {low}, got {value}")
+        if time_embedding_dim % 2:
+            raise ValueError(f"ConditionalMLP: time_embedding_dim must be even, got {time_embedding_dim}")
+        self.in_dim, self.out_dim, self.cond_dim = int(in_dim), int(out_dim), int(cond_dim)
+        self.num_actions, self.time_embedding_dim = int(num_actions), int(time_embedding_dim)
+        self.input_projection = nn.Linear(in_dim, hidden_dim, bias=False) if in_dim else None
+        self.cond_projection = nn.Linear(cond_dim, hidden_dim, bias=False) if cond_dim else None
+        self.action_embedding = nn.Embedding(num_actions, hidden_dim)
+        self.time_projection = (
+            nn.Linear(time_embedding_dim, hidden_dim, bias=False) if time_embedding_dim else None
+        )
+        layers: list[nn.Module] = []
+        for _ in range(num_layers - 1):
+            layers += [nn.SiLU(), nn.Linear(hidden_dim, hidden_dim)]
+        layers += [nn.SiLU(), nn.Linear(hidden_dim, out_dim)]
+        self.body = nn.Sequential(*layers)
+
+    def check_inputs(self, x, cond, action, t=None) -> torch.Size:
+        """Raise :class:`POMDPInputError` on wrong shapes/dtypes; return the batch shape."""
+        batch = self._check_action(action)
+        if self.in_dim:
+            _check_features(self.name, "x", x, batch, self.in_dim)
+        if self.cond_dim:
+            _check_features(self.name, "cond", cond, batch, self.cond_dim)
+        if self.time_embedding_dim:
+            if not isinstance(t, torch.Tensor) or t.shape != batch or not t.dtype.is_floating_point:
+                raise POMDPInputError(
+                    f"{self.name}: t must be a float tensor of shape {tuple(batch)}, got "
+                    f"{tuple(t.shape) if isinstance(t, torch.Tensor) else type(t).__name__}"
+                )
+        return batch
+
+    def project_input(self, x: torch.Tensor) -> torch.Tensor | float:
+        """First-layer contribution of ``x`` (unchecked)."""
+        return self.input_projection(x) if self.input_projection is not None else 0.0
+
+    def project_condition(self, cond, action, t=None) -> torch.Tensor:
+        """First-layer contribution of ``cond``, ``action`` and ``t`` (unchecked)."""
+        h = self.action_embedding(action)
+        if self.cond_projection is not None:
+            h = h + self.cond_projection(cond)
+        if self.time_projection is not None:
+            h = h + self.time_projection(sinusoidal_embedding(t, self.time_embedding_dim))
+        return h
+
+    def forward(self, x, cond, action, t=None) -> torch.Tensor:
+        self.check_inputs(x, cond, action, t)
+        return self.body(self.project_input(x) + self.project_condition(cond, action, t))
+
+
+class Denoiser(_Wrappable):
+    """v-prediction network ``v_hat(x_t, t, cond, a)`` of a conditional diffusion model.
+
+    ``x_t`` is the noisy sample in standardised units (``x_t = alpha_t x_0 + sigma_t eps``
+    with ``x_0 = sample_normalizer.normalize(sample)``); ``cond`` is in data units.
+    :func:`~torchrl_voila.modules.diffusion.ode_sample` returns samples in data units.
+
+    Examples:
+        >>> den = Denoiser(sample_dim=2, cond_dim=3, num_actions=4, hidden_dim=16)
+        >>> v = den(torch.randn(5, 2), torch.rand(5), torch.randn(5, 3), torch.randint(4, (5,)))
+        >>> v.shape
+        torch.Size([5, 2])
+    """
+
+    default_in_keys = ("noisy_sample", "time", "cond", "action")
+    default_out_keys = ("velocity",)
+
+    def __init__(
+        self,
+        sample_dim: int,
+        cond_dim: int,
+        num_actions: int,
+        hidden_dim: int = 256,
+        num_layers: int = 3,
+        *,
+        time_embedding_dim: int = 64,
+    ) -> None:
+        super().__init__()
+        if sample_dim < 1:
+            raise ValueError(f"Denoiser: sample_dim must be >= 1, got {sample_dim}")
+        self.sample_dim, self.cond_dim, self.num_actions = int(sample_dim), int(cond_dim), int(num_actions)
+        self.net = ConditionalMLP(
+            sample_dim,
+            sample_dim,
+            num_actions=num_actions,
+            cond_dim=cond_dim,
+            hidden_dim=hidden_dim,
+            num_layers=num_layers,
+            time_embedding_dim=time_embedding_dim,
+        )
+        self.net.check_input_values = False  # checked once here
+        self.sample_normalizer = FeatureNormalizer(sample_dim)
+        self.cond_normalizer = FeatureNormalizer(cond_dim)
+
+    def fit_normalization(self, sample: torch.Tensor | None = None, cond: torch.Tensor | None = None) -> "Denoiser":
+        """Fit the standardisation statistics to training data (before training)."""
+        if sample is not None:
+            self.sample_normalizer.fit(sample)
+        if cond is not None and self.cond_dim:
+            self.cond_normalizer.fit(cond)
+        return self
+
+    def check_inputs(self, cond, action, sample=None, *, sample_name: str = "sample") -> torch.Size:
+        """Check ``cond`` ``[*B, cond_dim]``, ``action`` ``[*B]`` and optionally a sample ``[*B, sample_dim]``."""
+        batch = self._check_action(action)
+        if self.cond_dim:
+            _check_features(self.name, "cond", cond, batch, self.cond_dim)
+        if sample is not None:
+            _check_features(self.name, sample_name, sample, batch, self.sample_dim)
+        return batch
+
+    def predict_velocity(self, x_t, t, normalized_cond, action) -> torch.Tensor:
+        """``v_hat`` without input checks, ``cond`` already standardised (the sampler's hot loop)."""
+        net = self.net
+        return net.body(net.project_input(x_t) + net.project_condition(normalized_cond, action, t))
+
+    def forward(self, x_t, t, cond, action) -> torch.Tensor:
+        batch = self.check_inputs(cond, action, x_t, sample_name="x_t")
+        if not isinstance(t, torch.Tensor) or t.shape != batch or not t.dtype.is_floating_point:
+            raise POMDPInputError(
+                f"Denoiser: t must be a float tensor of shape {tuple(batch)} (diffusion time in [0, 1])"
+            )
+        return self.predict_velocity(x_t, t, self._normalize_cond(cond), action)
+
+
+class Generator(_Wrappable):
+    """One-pass sampler ``sample = f(cond, a, omega)``, ``omega ~ N(0, I)`` ``[*B, sample_dim]``.
+
+    Distilled from a :class:`Denoiser`'s ODE sampler (same ``omega`` in, same sample out), so
+    it should share that denoiser's normalisation (:meth:`copy_normalization`).
+
+    Examples:
+        >>> gen = Generator(sample_dim=2, cond_dim=3, num_actions=4, hidden_dim=16)
+        >>> gen(torch.randn(5, 3), torch.randint(4, (5,)), torch.randn(5, 2)).shape
+        torch.Size([5, 2])
+        >>> g = torch.Generator().manual_seed(0)
+        >>> gen.sample(torch.randn(5, 3), torch.randint(4, (5,)), generator=g).shape
+        torch.Size([5, 2])
+    """
+
+    default_in_keys = ("cond", "action", "noise")
+    default_out_keys = ("sample",)
+
+    def __init__(
+        self,
+        sample_dim: int,
+        cond_dim: int,
+        num_actions: int,
+        hidden_dim: int = 256,
+        num_layers: int = 3,
+    ) -> None:
+        super().__init__()
+        if sample_dim < 1:
+            raise ValueError(f"Generator: sample_dim must be >= 1, got {sample_dim}")
+        self.sample_dim, self.cond_dim, self.num_actions = int(sample_dim), int(cond_dim), int(num_actions)
+        self.net = ConditionalMLP(
+            sample_dim, sample_dim, num_actions=num_actions, cond_dim=cond_dim,
+            hidden_dim=hidden_dim, num_layers=num_layers,
+        )
+        self.net.check_input_values = False
+        self.sample_normalizer = FeatureNormalizer(sample_dim)
+        self.cond_normalizer = FeatureNormalizer(cond_dim)
+
+    def fit_normalization(self, sample: torch.Tensor | None = None, cond: torch.Tensor | None = None) -> "Generator":
+        """Fit the standardisation statistics to training data."""
+        if sample is not None:
+            self.sample_normalizer.fit(sample)
+        if cond is not None and self.cond_dim:
+            self.cond_normalizer.fit(cond)
+        return self
+
+    @torch.no_grad()
+    def copy_normalization(self, denoiser: Denoiser) -> "Generator":
+        """Use ``denoiser``'s statistics (the teacher's standardised space is the student's)."""
+        self.sample_normalizer.load_state_dict(denoiser.sample_normalizer.state_dict())
+        self.cond_normalizer.load_state_dict(denoiser.cond_normalizer.state_dict())
+        return self
+
+    def forward(self, cond, action, noise) -> torch.Tensor:
+        batch = self._check_action(action)
+        if self.cond_dim:
+            _check_features(self.name, "cond", cond, batch, self.cond_dim)
+        _check_features(self.name, "noise", noise, batch, self.sample_dim)
+        z = self.net.body(
+            self.net.project_input(noise)
+            + self.net.project_condition(self._normalize_cond(cond), action)
+        )
+        return self.sample_normalizer.denormalize(z)
+
+    def sample(self, cond, action, *, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Draw ``omega ~ N(0, I)`` (from ``generator`` if given) and return ``f(cond, a, omega)``."""
+        noise = draw_normal(tuple(action.shape) + (self.sample_dim,), generator, self.net.action_embedding.weight)
+        return self(cond, action, noise)
+
+
+class LikelihoodModel(_Wrappable):
+    """Unnormalised observation log-likelihood ``l(s', a, o)`` (``exp(l)``: relative particle weights).
+
+    Examples:
+        >>> lik = LikelihoodModel(state_dim=3, num_actions=2, obs_dim=4, hidden_dim=16)
+        >>> s, a, o = torch.randn(5, 3), torch.randint(2, (5,)), torch.randn(6, 4)
+        >>> lik(s, a, o[:5]).shape, lik.pairwise_logits(s, a, o).shape
+        (torch.Size([5]), torch.Size([5, 6]))
+    """
+
+    default_in_keys = ("next_state", "action", "observation")
+    default_out_keys = ("log_likelihood",)
+
+    def __init__(
+        self,
+        state_dim: int,
+        num_actions: int,
+        obs_dim: int,
+        hidden_dim: int = 256,
+        num_layers: int = 3,
+    ) -> None:
+        super().__init__()
+        if obs_dim < 1:
+            raise ValueError(f"LikelihoodModel: obs_dim must be >= 1, got {obs_dim}")
+        self.state_dim, self.num_actions, self.obs_dim = int(state_dim), int(num_actions), int(obs_dim)
+        self.net = ConditionalMLP(
+            obs_dim, 1, num_actions=num_actions, cond_dim=state_dim,
+            hidden_dim=hidden_dim, num_layers=num_layers,
+        )
+        self.net.check_input_values = False
+        self.state_normalizer = FeatureNormalizer(state_dim)
+        self.observation_normalizer = FeatureNormalizer(obs_dim)
+
+    def fit_normalization(
+        self, next_state: torch.Tensor | None = None, observation: torch.Tensor | None = None
+    ) -> "LikelihoodModel":
+        """Fit the standardisation statistics to training data."""
+        if next_state is not None and self.state_dim:
+            self.state_normalizer.fit(next_state)
+        if observation is not None:
+            self.observation_normalizer.fit(observation)
+        return self
+
+    def _check(self, next_state, action, observation, obs_batch=None) -> torch.Size:
+        batch = self._check_action(action)
+        if self.state_dim:
+            _check_features(self.name, "next_state", next_state, batch, self.state_dim)
+        _check_features(self.name, "observation", observation, batch if obs_batch is None else obs_batch, self.obs_dim)
+        return batch
+
+    def _state_part(self, next_state, action):
+        state = self.state_normalizer.normalize(next_state) if self.state_dim else None
+        return self.net.project_condition(state, action)
+
+    def forward(self, next_state, action, observation) -> torch.Tensor:
+        self._check(next_state, action, observation)
+        h = self._state_part(next_state, action) + self.net.project_input(
+            self.observation_normalizer.normalize(observation)
+        )
+        return self.net.body(h).squeeze(-1)
+
+    def pairwise_logits(self, next_state, action, observation) -> torch.Tensor:
+        """``l(s'_i, a_i, o_j)`` for every ``i < N``, ``j < M``: ``[N, M]`` in one batched call.
+
+        Cost and memory scale with ``N * M * hidden_dim``: keep contrastive batches moderate.
+        """
+        if not isinstance(action, torch.Tensor) or action.dim() != 1:
+            raise POMDPInputError("LikelihoodModel.pairwise_logits: action must be a 1-D tensor [N]")
+        if not isinstance(observation, torch.Tensor) or observation.dim() != 2:
+            raise POMDPInputError(
+                f"LikelihoodModel.pairwise_logits: observation must be [M, {self.obs_dim}], got "
+                f"{tuple(observation.shape) if isinstance(observation, torch.Tensor) else type(observation).__name__}"
+            )
+        self._check(next_state, action, observation, obs_batch=observation.shape[:1])
+        state_part = self._state_part(next_state, action)  # [N, H]
+        obs_part = self.net.project_input(self.observation_normalizer.normalize(observation))  # [M, H]
+        return self.net.body(state_part.unsqueeze(1) + obs_part.unsqueeze(0)).squeeze(-1)
+
+
+def draw_normal(shape, generator: torch.Generator | None, like: torch.Tensor) -> torch.Tensor:
+    """Standard normal draws of ``shape`` on ``like``'s device/dtype, from ``generator`` if given.
+
+    The draws are made on the generator's own device (a CPU generator may feed CUDA tensors),
+    so results are reproducible from the generator's seed alone.
+    """
+    if generator is None:
+        return torch.randn(shape, device=like.device, dtype=like.dtype)
+    out = torch.randn(shape, generator=generator, device=generator.device, dtype=like.dtype)
+    return out.to(like.device)
+
+
+def draw_uniform(shape, generator: torch.Generator | None, like: torch.Tensor) -> torch.Tensor:
+    """Uniform ``[0, 1)`` draws, same conventions as :func:`draw_normal`."""
+    if generator is None:
+        return torch.rand(shape, device=like.device, dtype=like.dtype)
+    out = torch.rand(shape, generator=generator, device=generator.device, dtype=like.dtype)
+    return out.to(like.device)
