@@ -1,0 +1,21 @@
+"""Offline data: random-policy collection into replay buffers on disk, spec codecs, atomic writes."""
+from torchrl_voila.data.atomic import atomic_torch_save, atomic_write, atomic_write_json
+from torchrl_voila.data.codec import SpecCodec, flatten_transitions
+from torchrl_voila.data.collection import (
+    TransitionDataError,
+    collect_transitions,
+    load_transitions,
+    read_manifest,
+)
+
+__all__ = [
+    "SpecCodec",
+    "TransitionDataError",
+    "atomic_torch_save",
+    "atomic_write",
+    "atomic_write_json",
+    "collect_transitions",
+    "flatten_transitions",
+    "load_transitions",
+    "read_manifest",
+]

@@ -3,9 +3,11 @@ from torchrl_voila.envs.model import POMDPModel
 from torchrl_voila.envs.validation import POMDPInputError
 from torchrl_voila.envs.env import POMDPEnv
 from torchrl_voila.envs.registry import make, make_model, register, registered_problems
+from torchrl_voila.envs.learned import LearnedPOMDPModel
 
 __all__ = [
     "POMDPModel",
+    "LearnedPOMDPModel",
     "POMDPEnv",
     "POMDPInputError",
     "make",

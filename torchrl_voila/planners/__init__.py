@@ -1,4 +1,5 @@
 """Planners: VOPP, POMCP and the random baseline, all belief-tracking TorchRL policies."""
 from torchrl_voila.planners.random import RandomPlanner
+from torchrl_voila.planners.pomcp import POMCPPlanner
 
-__all__ = ["RandomPlanner"]
+__all__ = ["RandomPlanner", "POMCPPlanner"]

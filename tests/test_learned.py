@@ -1,0 +1,167 @@
+"""LearnedPOMDPModel: the model contract with (untrained) tiny networks."""
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import check_env_specs
+
+from torchrl_voila.envs import LearnedPOMDPModel, POMDPEnv, POMDPInputError, make
+from torchrl_voila.envs.problems import FloorPositioning, Tiger
+from torchrl_voila.modules import Generator, LikelihoodModel, ParticleFilter
+from torchrl_voila.planners import RandomPlanner
+from torchrl_voila.trainers.checkpoint import CheckpointError
+
+TINY = dict(hidden_dim=16, num_layers=2)
+KWARGS = {
+    "transition_generator": dict(sample_dim=2, cond_dim=2, num_actions=9, **TINY),
+    "observation_generator": dict(sample_dim=4, cond_dim=2, num_actions=9, **TINY),
+    "likelihood": dict(state_dim=2, num_actions=9, obs_dim=4, **TINY),
+}
+
+
+def tiny_model(seed: int = 0, **kwargs) -> LearnedPOMDPModel:
+    torch.manual_seed(seed)
+    return LearnedPOMDPModel(
+        FloorPositioning(seed=0),
+        Generator(**KWARGS["transition_generator"]),
+        Generator(**KWARGS["observation_generator"]),
+        LikelihoodModel(**KWARGS["likelihood"]),
+        network_kwargs=KWARGS,
+        problem={"name": "floor_positioning", "kwargs": {}},
+        **kwargs,
+    )
+
+
+def _step(model, n=64, seed=0):
+    td = model.initial_belief(n, generator=torch.Generator().manual_seed(seed))
+    td["action"] = torch.arange(n) % model.num_actions
+    return model.step(td, generator=torch.Generator().manual_seed(seed + 1))
+
+
+def test_specs_and_task_knowledge_come_from_the_task():
+    model, task = tiny_model(), FloorPositioning()
+    assert model.state_spec == task.state_spec and model.observation_spec == task.observation_spec
+    assert model.action_spec == task.action_spec
+    assert (model.discount, model.max_episode_steps, model.num_actions) == (0.99, 200, 9)
+    assert not model.has_discrete_observations
+    with pytest.raises(NotImplementedError, match="continuous"):
+        model.observation_key(torch.zeros(3, 4))
+    gen = torch.Generator().manual_seed(4)
+    belief = model.initial_belief(32, generator=gen)
+    expected = task.initial_belief(32, generator=torch.Generator().manual_seed(4))
+    assert torch.equal(belief["state", "position"], expected["state", "position"])
+    # the task's own heuristic and success test are used, not a learned guess
+    states = belief["state"]
+    assert torch.equal(model.leaf_value(states), task.leaf_value(states))
+    goal = TensorDict({"position": torch.tensor([[2.0, 0.25], [0.0, 0.25]])}, [2])
+    assert model.is_success(goal).tolist() == [True, False]
+
+
+def test_step_shapes_bounds_rewards_and_reproducibility():
+    model = tiny_model()
+    out = _step(model)
+    nxt = out["next"]
+    assert nxt["state", "position"].shape == (64, 2) and nxt["state", "position"].dtype == torch.float32
+    assert nxt["observation"].shape == (64, 4) and nxt["observation"].dtype == torch.float32
+    assert nxt["reward"].shape == (64,) and nxt["terminated"].dtype == torch.bool
+    assert model.state_spec.is_in(nxt["state"])  # projected into the world even when untrained
+    reward, terminated = model.task_model.reward_and_termination(out["state"], out["action"], nxt["state"])
+    assert torch.equal(nxt["reward"], reward) and torch.equal(nxt["terminated"], terminated)
+    # s' = f_T(s, a, omega) with omega from the generator: same seed, same sample
+    again = _step(model)["next"]
+    assert torch.equal(again["state", "position"], nxt["state", "position"])
+    assert torch.equal(again["observation"], nxt["observation"])
+    other = _step(model, seed=5)["next"]
+    assert not torch.equal(other["observation"], nxt["observation"])
+
+
+def test_step_uses_the_networks_on_flat_vectors():
+    model = tiny_model()
+    td = model.initial_belief(8, generator=torch.Generator().manual_seed(0))
+    td["action"] = torch.full((8,), 2)
+    gen = torch.Generator().manual_seed(11)
+    nxt = model.step(td, generator=gen)["next"]
+    gen.manual_seed(11)
+    omega_t, omega_z = torch.randn(8, 2, generator=gen), torch.randn(8, 4, generator=gen)
+    with torch.no_grad():
+        expected_state = model.transition_generator(td["state", "position"], td["action"], omega_t)
+        expected_state = torch.minimum(expected_state.clamp(min=0), torch.tensor([2.0, 1.0]))
+        expected_obs = model.observation_generator(expected_state, td["action"], omega_z)
+        logit = model.likelihood(expected_state, td["action"], expected_obs)
+    assert torch.allclose(nxt["state", "position"], expected_state)
+    assert torch.allclose(nxt["observation"], expected_obs)
+    log_prob = model.observation_log_prob(nxt["state"], td["action"], nxt["observation"])
+    assert log_prob.shape == (8,) and torch.allclose(log_prob, logit)
+
+
+def test_pomdp_env_over_the_learned_model_passes_check_env_specs():
+    env = POMDPEnv(tiny_model(), batch_size=[4], seed=0)
+    check_env_specs(env)
+    rollout = env.rollout(6, break_when_any_done=False)  # untrained f_T may jump into a goal
+    assert rollout["next", "observation"].shape == (4, 6, 4)
+
+
+def test_particle_filter_and_belief_policy_run_unchanged():
+    model = tiny_model()
+    pf = ParticleFilter(model)
+    belief = model.initial_belief(128, task=model.sample_task(3))
+    observation = model.task_model.wall_distances(belief["state", "position"][:, 0])
+    new, ess = pf.update(belief, torch.tensor([0, 4, 8]), observation, generator=torch.Generator().manual_seed(0))
+    assert new.batch_size == (3, 128) and ess.shape == (3,)
+    assert torch.isfinite(new["state", "position"]).all() and torch.all((ess >= 1) & (ess <= 128))
+    with pytest.raises(POMDPInputError):
+        pf.update(belief, torch.tensor([0, 4, 8]), observation[:, :3])
+    # a belief-tracking policy with the learned model acts in the real env
+    env = make("floor_positioning", seed=0)
+    rollout = env.rollout(4, policy=RandomPlanner(model, num_particles=64, seed=0))
+    assert rollout["action"].shape == (4,)
+
+
+def test_save_load_round_trip_and_damaged_files(tmp_path):
+    model = tiny_model(seed=3)
+    path = tmp_path / "learned_model.pt"
+    model.save(path)
+    loaded = LearnedPOMDPModel.load(path)  # the task model is rebuilt from the recorded problem
+    assert isinstance(loaded.task_model, FloorPositioning)
+    a, b = _step(model)["next"], _step(loaded)["next"]
+    assert torch.equal(a["state", "position"], b["state", "position"])
+    assert torch.equal(a["observation"], b["observation"])
+    assert torch.equal(
+        model.observation_log_prob(a["state"], torch.zeros(64, dtype=torch.long), a["observation"]),
+        loaded.observation_log_prob(a["state"], torch.zeros(64, dtype=torch.long), a["observation"]),
+    )
+    path.write_bytes(path.read_bytes()[:200])  # truncated
+    with pytest.raises(CheckpointError, match="learned_model.pt is corrupt or truncated"):
+        LearnedPOMDPModel.load(path)
+    unsaveable = LearnedPOMDPModel(FloorPositioning(), model.transition_generator, model.observation_generator,
+                                   model.likelihood)
+    with pytest.raises(ValueError, match="network_kwargs"):
+        unsaveable.save(tmp_path / "x.pt")
+
+
+def test_bad_construction_is_rejected():
+    nets = (Generator(2, 2, 9, **TINY), Generator(4, 2, 9, **TINY), LikelihoodModel(2, 9, 4, **TINY))
+    with pytest.raises(TypeError, match="reward_and_termination"):
+        LearnedPOMDPModel(Tiger(), *nets)
+    with pytest.raises(ValueError, match="observation_generator.sample_dim is 3"):
+        LearnedPOMDPModel(FloorPositioning(), nets[0], Generator(3, 2, 9, **TINY), nets[2])
+    with pytest.raises(ValueError, match="5 actions"):
+        LearnedPOMDPModel(FloorPositioning(), Generator(2, 2, 5, **TINY), nets[1], nets[2])
+    with pytest.raises(TypeError, match="real problem"):
+        LearnedPOMDPModel(tiny_model(), *nets)
+
+
+def test_vopp_plans_with_the_learned_model():
+    planners = pytest.importorskip("torchrl_voila.planners")
+    if not hasattr(planners, "VOPPPlanner"):
+        pytest.skip("VOPPPlanner is not available yet")
+    model = tiny_model()
+    env = make("floor_positioning", seed=0)
+    policy = planners.VOPPPlanner(model, time_budget=0.05, num_simulations=256, num_particles=256, seed=0)
+    try:
+        rollout = env.rollout(2, policy=policy)
+    except NotImplementedError as err:  # continuous observations need VOPP's progressive widening
+        pytest.skip(f"VOPP cannot plan with continuous observations yet: {err}")
+    assert rollout["action"].shape == (2,)
+    assert bool(((rollout["action"] >= 0) & (rollout["action"] < 9)).all())

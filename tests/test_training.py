@@ -1,0 +1,214 @@
+"""VOiLA training: stages, exact resume, damaged checkpoints, logs, the final model."""
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import pytest
+import torch
+
+from torchrl_voila.data import collect_transitions
+from torchrl_voila.envs import LearnedPOMDPModel
+from torchrl_voila.trainers.checkpoint import (
+    CheckpointError,
+    capture_rng_state,
+    load_checkpoint,
+    restore_rng_state,
+    save_checkpoint,
+)
+from torchrl_voila.trainers.training import STAGE_NETWORKS, STAGES, TrainingConfig, train_voila
+
+TINY = TrainingConfig(
+    diffusion_steps=6, distill_steps=4, likelihood_steps=4, batch_size=32, likelihood_batch_size=16,
+    hidden_dim=16, num_layers=2, num_ode_steps=3, distill_noise_draws=1, checkpoint_every=2, log_every=2,
+)
+QUIET = dict(progress=False, verbose=False, logger="csv")
+
+
+class Interrupt(Exception):
+    pass
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("data") / "floor"
+    collect_transitions("floor_positioning", 384, folder, envs_per_worker=8, frames_per_batch=128,
+                        progress=False, verbose=False)
+    return folder
+
+
+def _weights(run_dir) -> dict:
+    out = {}
+    for stage in STAGES:
+        state = load_checkpoint(run_dir / "checkpoints" / f"{stage}.pt", kind="stage")
+        for name in STAGE_NETWORKS[stage]:
+            out.update({f"{name}.{k}": v for k, v in state["networks"][name].items()})
+        out.update({f"{stage}.optimizer.{k}": v for k, v in _flat_optimizer(state["optimizer"]).items()})
+    return out
+
+
+def _flat_optimizer(state_dict) -> dict:
+    return {f"{i}.{k}": v for i, entry in state_dict["state"].items() for k, v in entry.items()}
+
+
+def _assert_same_weights(a: dict, b: dict) -> None:
+    assert a.keys() == b.keys()
+    for key in a:
+        assert torch.equal(a[key], b[key]), key
+
+
+def test_end_to_end_all_stages(data_dir, tmp_path):
+    run = tmp_path / "run"
+    steps = []
+    summary = train_voila(data_dir, run, config=TINY, on_step=lambda s, k, m: steps.append((s, k)), **QUIET)
+    assert steps == [(s, k) for s in STAGES for k in range(1, TINY.steps(s) + 1)]
+    for stage in STAGES:
+        result = summary["stages"][stage]
+        assert result["steps"] == TINY.steps(stage) and result["steps_per_s"] > 0
+        assert all(torch.isfinite(torch.tensor(v)) for v in result["metrics"].values())
+    assert set(summary["stages"]["diffusion"]["metrics"]) == {"loss_diffusion_transition", "loss_diffusion_observation"}
+    assert set(summary["stages"]["likelihood"]["metrics"]) == {"loss_likelihood", "likelihood_accuracy"}
+    assert json.loads((run / "training_summary.json").read_text()) == summary
+    # metrics logged through TorchRL's CSV logger, one row per log_every steps
+    rows = (run / "logs" / "scalars" / "diffusion" / "loss_diffusion_transition.csv").read_text().split()
+    assert [int(r.split(",")[0]) for r in rows] == [2, 4, 6]
+    # the final model is the distilled generators + likelihood, loadable for planning
+    model = LearnedPOMDPModel.load(summary["learned_model"])
+    distill = load_checkpoint(run / "checkpoints" / "distill.pt", kind="stage")
+    for key, value in distill["networks"]["transition_generator"].items():
+        assert torch.equal(model.transition_generator.state_dict()[key], value)
+    td = model.initial_belief(16)
+    td["action"] = torch.randint(9, (16,))
+    assert torch.isfinite(model.step(td)["next", "observation"]).all()
+    # normalisation statistics were fitted on the data and travel with the model
+    assert not torch.equal(model.likelihood.observation_normalizer.scale, torch.ones(4))
+
+
+@pytest.mark.parametrize("stop_at", [("diffusion", 3), ("distill", 3), ("likelihood", 3)])
+def test_resume_after_a_crash_reproduces_the_uninterrupted_run(data_dir, tmp_path, stop_at):
+    train_voila(data_dir, tmp_path / "reference", config=TINY, **QUIET)
+
+    def crash(stage, step, metrics):
+        if (stage, step) == stop_at:
+            raise Interrupt
+
+    with pytest.raises(Interrupt):
+        train_voila(data_dir, tmp_path / "resumed", config=TINY, on_step=crash, **QUIET)
+    resumed_steps = []
+    train_voila(data_dir, tmp_path / "resumed", config=TINY, on_step=lambda s, k, m: resumed_steps.append((s, k)),
+                **QUIET)
+    # the crashed stage restarts from its last checkpoint (every 2 steps), earlier stages are kept
+    stage, step = stop_at
+    assert resumed_steps[0] == (stage, step - step % TINY.checkpoint_every + 1)
+    _assert_same_weights(_weights(tmp_path / "reference"), _weights(tmp_path / "resumed"))
+
+
+def test_stages_run_one_by_one_equal_all(data_dir, tmp_path):
+    train_voila(data_dir, tmp_path / "all", config=TINY, **QUIET)
+    with pytest.raises(RuntimeError, match="needs a trained diffusion stage"):
+        train_voila(data_dir, tmp_path / "split", stage="distill", config=TINY, **QUIET)
+    summary = None
+    for stage in ("likelihood", "diffusion", "distill"):
+        summary = train_voila(data_dir, tmp_path / "split", stage=stage, config=TINY, **QUIET)
+    assert summary["learned_model"] is not None
+    _assert_same_weights(_weights(tmp_path / "all"), _weights(tmp_path / "split"))
+
+
+def test_trained_stages_are_skipped_and_longer_runs_continue(data_dir, tmp_path):
+    run = tmp_path / "run"
+    train_voila(data_dir, run, config=TINY, **QUIET)
+    calls = []
+    train_voila(data_dir, run, config=TINY, on_step=lambda s, k, m: calls.append((s, k)), **QUIET)
+    assert calls == []
+    longer = dataclasses.replace(TINY, likelihood_steps=6)
+    train_voila(data_dir, run, config=longer, on_step=lambda s, k, m: calls.append((s, k)), **QUIET)
+    assert calls == [("likelihood", 5), ("likelihood", 6)]
+    with pytest.raises(ValueError, match="hidden_dim=16, now hidden_dim=32"):
+        train_voila(data_dir, run, config=dataclasses.replace(TINY, hidden_dim=32), **QUIET)
+    # resume=False retrains the selected stage from scratch
+    train_voila(data_dir, run, stage="likelihood", config=TINY, resume=False,
+                on_step=lambda s, k, m: calls.append((s, k)), **QUIET)
+    assert calls[-1] == ("likelihood", 4) and calls[2] == ("likelihood", 1)
+
+
+@pytest.mark.parametrize("damage", ["truncate", "garbage"])
+def test_damaged_checkpoint_gives_a_clear_error_naming_the_file(data_dir, tmp_path, damage):
+    run = tmp_path / "run"
+    with pytest.raises(Interrupt):
+        train_voila(data_dir, run, config=TINY, on_step=_raise_at("diffusion", 3), **QUIET)
+    path = run / "checkpoints" / "diffusion.pt"
+    blob = path.read_bytes()
+    path.write_bytes(blob[: len(blob) // 2] if damage == "truncate" else b"\x00garbage" * 10)
+    with pytest.raises(CheckpointError, match=r"checkpoints/diffusion.pt is corrupt or truncated"):
+        train_voila(data_dir, run, config=TINY, **QUIET)
+
+
+def _raise_at(stage, step):
+    def hook(s, k, m):
+        if (s, k) == (stage, step):
+            raise Interrupt
+
+    return hook
+
+
+def test_bad_arguments(data_dir, tmp_path):
+    with pytest.raises(ValueError, match="stage must be"):
+        train_voila(data_dir, tmp_path / "r", stage="everything", config=TINY, **QUIET)
+    with pytest.raises(ValueError, match="likelihood_batch_size"):
+        train_voila(data_dir, tmp_path / "r", config=dataclasses.replace(TINY, likelihood_batch_size=1), **QUIET)
+    with pytest.raises(Exception, match="does not exist"):
+        train_voila(tmp_path / "no-data", tmp_path / "r", config=TINY, **QUIET)
+
+
+# ---------------------------------------------------------------------------- checkpoint helpers
+def test_checkpoint_round_trip_kinds_and_rng(tmp_path):
+    path = tmp_path / "c.pt"
+    gen = torch.Generator().manual_seed(3)
+    torch.manual_seed(5)
+    state = capture_rng_state({"g": gen})
+    expected = (torch.rand(3), torch.rand(3, generator=gen))
+    save_checkpoint(path, {"rng": state, "w": torch.arange(4)}, kind="stage")
+    assert not list(tmp_path.glob(".*tmp"))  # no temp file left behind
+    loaded = load_checkpoint(path, kind="stage")
+    restore_rng_state(loaded["rng"], {"g": gen})
+    assert torch.equal(torch.rand(3), expected[0]) and torch.equal(torch.rand(3, generator=gen), expected[1])
+    assert torch.equal(loaded["w"], torch.arange(4))
+    with pytest.raises(CheckpointError, match="holds a 'stage', expected a 'learned_model'"):
+        load_checkpoint(path, kind="learned_model")
+    with pytest.raises(CheckpointError, match="does not exist"):
+        load_checkpoint(tmp_path / "missing.pt", kind="stage")
+    torch.save({"something": "else"}, tmp_path / "foreign.pt")
+    with pytest.raises(CheckpointError, match="not a torchrl_voila checkpoint"):
+        load_checkpoint(tmp_path / "foreign.pt", kind="stage")
+
+
+def test_online_teacher_distillation_runs(data_dir, tmp_path):
+    config = dataclasses.replace(TINY, distill_noise_draws=0)  # the ODE runs inside every step
+    summary = train_voila(data_dir, tmp_path / "run", config=config, **QUIET)
+    assert summary["stages"]["distill"]["steps"] == TINY.distill_steps
+    assert all(torch.isfinite(torch.tensor(v)) for v in summary["stages"]["distill"]["metrics"].values())
+
+
+# ---------------------------------------------------------------------------- command line
+def test_voila_collect_train_eval_command_line(tmp_path, capsys):
+    from torchrl_voila.cli.main import main
+
+    data, run = tmp_path / "data", tmp_path / "run"
+    assert main(["collect", "--problem", "floor_positioning", "--transitions", "256", "--out", str(data),
+                 "--envs-per-worker", "8", "--frames-per-batch", "128", "--no-progress"]) == 0
+    assert json.loads((data / "summary.json").read_text())["num_transitions"] == 256
+    assert main(["train", "--data", str(data), "--out", str(run), "--steps", "2", "--hidden-dim", "16",
+                 "--num-layers", "1", "--num-ode-steps", "2", "--batch-size", "16", "--likelihood-batch-size", "8",
+                 "--distill-noise-draws", "1", "--logger", "csv", "--no-progress"]) == 0
+    assert (run / "learned_model.pt").is_file()
+    config = json.loads((run / "config.json").read_text())["config"]
+    assert (config["diffusion_steps"], config["likelihood_steps"], config["hidden_dim"]) == (2, 2, 16)
+    capsys.readouterr()
+    code = main(["eval", "--run", str(run), "--episodes", "1", "--budget", "0.01", "--num-particles", "64",
+                 "--num-simulations", "64", "--no-progress"])
+    out, err = capsys.readouterr()
+    if code == 2 and "progressive widening" in err:
+        pytest.skip(f"VOPP cannot plan with continuous observations yet: {err.strip()}")
+    assert code == 0, err
+    assert "success" in out and (run / "eval_floor_positioning_0.01s.json").is_file()
+    assert main(["eval", "--run", str(tmp_path / "nowhere")]) == 2

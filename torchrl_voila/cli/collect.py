@@ -1,0 +1,60 @@
+"""``voila collect``: random-policy transitions of a problem into a replay buffer on disk.
+
+Example (the paper's data set size; resumable: rerun with a larger ``--transitions``)::
+
+    voila collect --problem floor_positioning --transitions 50000 --out data/floor
+"""
+from __future__ import annotations
+
+import argparse
+import json
+
+__all__ = ["configure", "run", "parse_problem_args"]
+
+
+def parse_problem_args(items: list[str] | None) -> dict:
+    """``["step_size=0.1", "name=x"]`` -> ``{"step_size": 0.1, "name": "x"}`` (JSON values, else strings).
+
+    Examples:
+        >>> parse_problem_args(["n=20", "noise=0.5", "label=a"])
+        {'n': 20, 'noise': 0.5, 'label': 'a'}
+    """
+    out = {}
+    for item in items or []:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--problem-arg must look like KEY=VALUE, got {item!r}")
+        try:
+            out[key] = json.loads(value)
+        except ValueError:
+            out[key] = value
+    return out
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--problem", default="floor_positioning", help="registered problem name")
+    parser.add_argument("--transitions", type=int, default=50_000, help="target data set size (paper: 50000)")
+    parser.add_argument("--out", required=True, help="data set folder (created; resumed if it exists)")
+    parser.add_argument("--workers", type=int, default=1, help="collector processes (MultiSyncCollector if > 1)")
+    parser.add_argument("--envs-per-worker", type=int, default=64, help="batched envs per worker")
+    parser.add_argument("--frames-per-batch", type=int, default=4096, help="transitions per committed chunk")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--problem-arg", action="append", metavar="KEY=VALUE", help="problem constructor argument")
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    from torchrl_voila.data import collect_transitions
+
+    collect_transitions(
+        args.problem,
+        args.transitions,
+        args.out,
+        problem_kwargs=parse_problem_args(args.problem_arg),
+        num_workers=args.workers,
+        envs_per_worker=args.envs_per_worker,
+        frames_per_batch=args.frames_per_batch,
+        seed=args.seed,
+        progress=not args.no_progress,
+    )
+    return 0

@@ -1,0 +1,118 @@
+"""``voila eval``: VOPP planning with a learned model, scored in the real env.
+
+The planner plans and filters with the run's :class:`~torchrl_voila.envs.LearnedPOMDPModel`
+(learned transitions, observations and likelihood; the evaluated problem's rewards, initial
+belief and heuristic); episodes run in the real problem's env through the evaluation harness
+(:func:`~torchrl_voila.trainers.evaluation.evaluate`). Prints the success rate and the mean
+discounted return with 95 % CIs and writes them, with every episode, to a JSON file::
+
+    voila eval --run runs/floor --problem floor_positioning --episodes 100 --budget 1.0
+"""
+from __future__ import annotations
+
+import argparse
+import functools
+import sys
+from pathlib import Path
+
+__all__ = ["configure", "run", "load_learned_model"]
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--run", required=True, help="run folder of `voila train` (or a learned_model.pt file)")
+    parser.add_argument("--problem", default=None, help="problem to evaluate on (default: the one trained on)")
+    parser.add_argument("--problem-arg", action="append", metavar="KEY=VALUE", help="problem constructor argument")
+    parser.add_argument("--episodes", type=int, default=20, help="episodes (paper: 100)")
+    parser.add_argument("--budget", type=float, default=0.1, help="planning time per step in seconds (paper: 1.0)")
+    parser.add_argument("--num-simulations", type=int, default=None, help="VOPP simulations per iteration")
+    parser.add_argument("--num-particles", type=int, default=None, help="belief particles")
+    parser.add_argument("--workers", type=int, default=1, help="episode worker processes")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the first episode")
+    parser.add_argument("--device", default=None, help="cpu (default) or cuda")
+    parser.add_argument("--out", default=None, help="results JSON (default RUN/eval_<problem>_<budget>s.json)")
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+
+def load_learned_model(path: str, problem: str, problem_kwargs: dict, device: str | None):
+    """The learned model at ``path`` with ``problem`` as its task (a picklable factory's body)."""
+    from torchrl_voila.envs import LearnedPOMDPModel, make_model
+
+    kwargs = dict(problem_kwargs)
+    if device is not None:
+        kwargs.setdefault("device", device)
+    return LearnedPOMDPModel.load(path, make_model(problem, **kwargs), device=device)
+
+
+def run(args: argparse.Namespace) -> int:
+    from torchrl_voila.cli.collect import parse_problem_args
+    from torchrl_voila.data.atomic import atomic_write_json
+    from torchrl_voila.envs import LearnedPOMDPModel
+    from torchrl_voila.trainers.evaluation import evaluate, summarize
+
+    try:
+        from torchrl_voila.planners import VOPPPlanner  # noqa: F401
+    except ImportError as err:
+        print(f"voila eval: the VOPP planner is not available in this installation ({err})", file=sys.stderr)
+        return 2
+    run_path = Path(args.run)
+    model_path = run_path / "learned_model.pt" if run_path.is_dir() else run_path
+    if not model_path.is_file():
+        print(f"voila eval: no learned model at {model_path}; run `voila train --out {args.run}` first",
+              file=sys.stderr)
+        return 2
+    recorded = LearnedPOMDPModel.load(model_path).problem or {}  # validates the file before any episode
+    problem = args.problem or recorded.get("name")
+    if problem is None:
+        print(f"voila eval: {model_path} records no problem; pass --problem", file=sys.stderr)
+        return 2
+    problem_kwargs = parse_problem_args(args.problem_arg)
+    if args.problem is None and not args.problem_arg:
+        problem_kwargs = dict(recorded.get("kwargs", {}))
+
+    planner_kwargs = {"time_budget": args.budget}
+    if args.num_simulations is not None:
+        planner_kwargs["num_simulations"] = args.num_simulations
+    if args.num_particles is not None:
+        planner_kwargs["num_particles"] = args.num_particles
+    try:
+        results = _evaluate(evaluate, problem, problem_kwargs, planner_kwargs, model_path, args)
+    except NotImplementedError as err:  # e.g. a planner without continuous-observation support
+        print(f"voila eval: VOPP cannot plan with this model: {err}", file=sys.stderr)
+        return 2
+    summary = summarize(results)
+    print(
+        f"{problem}: VOPP with the learned model at {args.budget:g} s/step, {summary['episodes']} episodes: "
+        f"success {100 * summary['success_rate']:.1f} % ± {100 * summary['ci95_success']:.1f}, "
+        f"return {summary['mean_return']:.2f} ± {summary['ci95_return']:.2f} "
+        f"({summary['mean_steps']:.1f} steps per episode)"
+    )
+    out = Path(args.out) if args.out else (model_path.parent / f"eval_{problem}_{args.budget:g}s.json")
+    atomic_write_json(out, {
+        "model": str(model_path),
+        "problem": problem,
+        "problem_kwargs": problem_kwargs,
+        "planner": "vopp",
+        "planner_kwargs": planner_kwargs,
+        "seed": args.seed,
+        "summary": summary,
+        "episodes": [r.to_dict() for r in results],
+    })
+    print(f"results written to {out}")
+    return 0
+
+
+def _evaluate(evaluate, problem, problem_kwargs, planner_kwargs, model_path, args):
+    """Run the harness: the real problem's env, VOPP planning with the learned model."""
+    return evaluate(
+        problem,
+        "vopp",
+        problem_kwargs=problem_kwargs,
+        planner_kwargs=planner_kwargs,
+        episodes=args.episodes,
+        seed=args.seed,
+        workers=args.workers,
+        progress=not args.no_progress,
+        device=args.device,
+        planner_model=functools.partial(load_learned_model, str(model_path), problem, problem_kwargs, args.device),
+        desc=f"VOPP + learned model on {problem}",
+    )

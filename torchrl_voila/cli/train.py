@@ -1,0 +1,80 @@
+"""``voila train``: train VOiLA's learned model (diffusion -> distill -> likelihood) on a data set.
+
+Defaults finish in a few minutes on a laptop CPU; ``--large`` selects wider networks and ten
+times the steps (GPU scale; the paper states no training hyperparameters). Interrupted runs
+resume from their checkpoints when rerun with the same ``--out``::
+
+    voila train --data data/floor --out runs/floor
+    voila train --data data/floor --out runs/floor --stage likelihood --steps 3000
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+__all__ = ["configure", "run", "config_from_args"]
+
+_STAGE_CHOICES = ("all", "diffusion", "distill", "likelihood")
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    from torchrl_voila.trainers.training import TrainingConfig
+
+    defaults = TrainingConfig()
+    parser.add_argument("--data", required=True, help="data set folder written by `voila collect`")
+    parser.add_argument("--out", required=True, help="run folder (checkpoints, logs, learned_model.pt)")
+    parser.add_argument("--stage", default="all", choices=_STAGE_CHOICES)
+    parser.add_argument("--steps", type=int, default=None, help="optimizer steps of every selected stage")
+    parser.add_argument("--large", action="store_true", help="GPU-scale preset (width 256, 10x steps)")
+    for stage in ("diffusion", "distill", "likelihood"):
+        parser.add_argument(f"--{stage}-steps", type=int, default=None,
+                            help=f"steps of the {stage} stage (default {getattr(defaults, f'{stage}_steps')})")
+    for field, kind in (("batch_size", int), ("likelihood_batch_size", int), ("learning_rate", float),
+                        ("hidden_dim", int), ("num_layers", int), ("num_ode_steps", int),
+                        ("distill_noise_draws", int), ("checkpoint_every", int), ("log_every", int),
+                        ("seed", int)):
+        parser.add_argument("--" + field.replace("_", "-"), type=kind, default=None,
+                            help=f"default {getattr(defaults, field)}")
+    parser.add_argument("--device", default=None, help="cpu (default) or cuda")
+    parser.add_argument("--threads", type=int, default=None,
+                        help="torch CPU threads (default: torch's; 1 is fastest on a busy shared CPU)")
+    parser.add_argument("--no-resume", action="store_true", help="retrain the selected stages from scratch")
+    parser.add_argument("--logger", default="auto", choices=["auto", "csv", "none"])
+    parser.add_argument("--no-progress", action="store_true", help="hide progress bars")
+
+
+def config_from_args(args: argparse.Namespace):
+    """The :class:`~torchrl_voila.trainers.training.TrainingConfig` an argument namespace asks for."""
+    from torchrl_voila.trainers.training import STAGES, TrainingConfig
+
+    config = TrainingConfig.large() if args.large else TrainingConfig()
+    overrides = {}
+    if args.steps is not None:
+        for stage in STAGES if args.stage == "all" else (args.stage,):
+            overrides[f"{stage}_steps"] = args.steps
+    for field in [f.name for f in dataclasses.fields(TrainingConfig)]:
+        value = getattr(args, field, None)
+        if value is not None:
+            overrides[field] = value
+    return dataclasses.replace(config, **overrides)
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from torchrl_voila.trainers.training import train_voila
+
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    summary = train_voila(
+        args.data,
+        args.out,
+        stage=args.stage,
+        config=config_from_args(args),
+        resume=not args.no_resume,
+        progress=not args.no_progress,
+        logger=args.logger,
+    )
+    if summary["learned_model"] is None:
+        print("no learned model yet: not every stage is trained; run `voila train --stage all` on this folder")
+    return 0

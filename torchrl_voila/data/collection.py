@@ -1,0 +1,378 @@
+"""Offline, task-agnostic data collection (paper Sec. III-B.1) into a replay buffer on disk.
+
+:func:`collect_transitions` runs TorchRL's :class:`~torchrl.collectors.Collector` (or a
+:class:`~torchrl.collectors.MultiSyncCollector` over worker processes) with a uniform
+:class:`~torchrl.envs.utils.RandomPolicy` on the real env built with ``expose_state=True``,
+so every transition records the hidden true state: ``state``, ``action``, ``observation``
+and, under ``"next"``, ``state``, ``observation``, ``reward``, ``done``, ``terminated``,
+``truncated`` (TorchRL's transition format), plus a data-set-wide ``traj_id``.
+
+On-disk layout of ``out_dir`` (the manifest is the commit point)::
+
+    manifest.json          # committed chunks, counts, config; replaced atomically per chunk
+    chunks/chunk-000000/   # one memory-mapped TensorDict per committed collector batch
+    summary.json           # counts, episodes, per-key shapes, wall time
+
+A chunk is written to a temporary folder and renamed into place *before* the manifest lists
+it, so a crash at any point leaves the manifest describing complete chunks only; anything
+it does not list is debris, removed by the next run. Re-running with a larger target
+appends only the missing transitions, in a new *segment* (a fresh collector run whose seed
+is derived from ``seed`` and the segment index, starting new episodes).
+
+:func:`load_transitions` rebuilds a :class:`~torchrl.data.TensorDictReplayBuffer` with a
+:class:`~torchrl.data.LazyMemmapStorage` holding exactly the committed transitions.
+"""
+from __future__ import annotations
+
+import functools
+import json
+import os
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import LazyMemmapStorage, RandomSampler, TensorDictReplayBuffer
+from tqdm.auto import tqdm
+
+from torchrl_voila.data.atomic import atomic_write_json
+
+__all__ = ["collect_transitions", "load_transitions", "read_manifest", "TransitionDataError"]
+
+FORMAT = "torchrl_voila.transitions"
+VERSION = 1
+MANIFEST = "manifest.json"
+SUMMARY = "summary.json"
+CHUNKS = "chunks"
+#: Seeds of successive segments are this far apart (any odd stride works; it only has to
+#: keep segments of one data set from replaying each other's random streams).
+SEGMENT_SEED_STRIDE = 1_000_003
+
+
+class TransitionDataError(RuntimeError):
+    """A transition data set on disk is missing, corrupt, or does not match the request."""
+
+
+# ---------------------------------------------------------------------------- manifest
+def read_manifest(out_dir: str | os.PathLike) -> dict:
+    """The committed state of a data set folder (raises :class:`TransitionDataError`)."""
+    path = Path(out_dir) / MANIFEST
+    if not path.exists():
+        raise TransitionDataError(f"no transition data set at {Path(out_dir)}: {path} does not exist")
+    try:
+        manifest = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise TransitionDataError(f"corrupt data set manifest {path}: {exc}") from exc
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+        raise TransitionDataError(f"{path} is not a {FORMAT} manifest")
+    if manifest.get("version") != VERSION:
+        raise TransitionDataError(f"{path} has format version {manifest.get('version')}, expected {VERSION}")
+    return manifest
+
+
+def _new_manifest(problem, problem_kwargs, seed, envs_per_worker, num_workers, frames_per_batch) -> dict:
+    return {
+        "format": FORMAT,
+        "version": VERSION,
+        "problem": problem,
+        "problem_kwargs": problem_kwargs,
+        "seed": seed,
+        "envs_per_worker": envs_per_worker,
+        "num_workers": num_workers,
+        "frames_per_batch": frames_per_batch,
+        "num_transitions": 0,
+        "num_segments": 0,
+        "next_traj_id": 0,
+        "wall_time_s": 0.0,
+        "keys": None,
+        "chunks": [],
+    }
+
+
+def _check_compatible(manifest: dict, problem: str, problem_kwargs: dict, seed: int, path: Path) -> None:
+    for field, wanted in (("problem", problem), ("problem_kwargs", problem_kwargs), ("seed", seed)):
+        if manifest.get(field) != wanted:
+            raise TransitionDataError(
+                f"{path / MANIFEST} holds a data set with {field}={manifest.get(field)!r}, but "
+                f"{field}={wanted!r} was requested; use another out_dir to collect a different data set"
+            )
+
+
+def _key_name(key) -> str:
+    return "/".join(key) if isinstance(key, tuple) else str(key)
+
+
+def _key_layout(td: TensorDictBase) -> dict:
+    return {
+        _key_name(key): {"shape": list(value.shape[td.batch_dims:]), "dtype": str(value.dtype).replace("torch.", "")}
+        for key, value in td.items(include_nested=True, leaves_only=True)
+    }
+
+
+# ---------------------------------------------------------------------------- collection
+def _env_factory(problem: str, problem_kwargs: dict, envs_per_worker: int, seed: int):
+    from torchrl_voila.envs.registry import make
+
+    return functools.partial(
+        make, problem, batch_size=[envs_per_worker], expose_state=True, seed=seed, **problem_kwargs
+    )
+
+
+def _build_collector(problem, problem_kwargs, envs_per_worker, num_workers, frames_per_batch, total_frames, seed):
+    from torchrl.collectors import Collector, MultiSyncCollector
+    from torchrl.envs.utils import RandomPolicy
+
+    env_fn = _env_factory(problem, problem_kwargs, envs_per_worker, seed)
+    probe = env_fn()
+    policy = RandomPolicy(probe.action_spec)
+    if num_workers == 1:
+        collector = Collector(probe, policy, frames_per_batch=frames_per_batch, total_frames=total_frames)
+    else:
+        probe.close()
+        collector = MultiSyncCollector(
+            [env_fn] * num_workers, policy, frames_per_batch=frames_per_batch, total_frames=total_frames,
+            cat_results="stack",
+        )
+    collector.set_seed(seed)
+    return collector
+
+
+def _to_transitions(batch: TensorDictBase, traj_offset: int) -> TensorDict:
+    """Flatten a collector batch ``[..., T]`` to ``[N]`` transitions with global trajectory ids."""
+    traj_ids = batch.get(("collector", "traj_ids"))
+    flat = batch.exclude("collector").reshape(-1).to_tensordict()
+    flat.set("traj_id", traj_ids.reshape(-1).long() + traj_offset)
+    return flat
+
+
+def _write_chunk(out_dir: Path, index: int, data: TensorDict) -> str:
+    chunks = out_dir / CHUNKS
+    chunks.mkdir(parents=True, exist_ok=True)
+    name = f"chunk-{index:06d}"
+    final = chunks / name
+    tmp = chunks / f".tmp-{name}-{os.getpid()}"
+    for stale in (tmp, final):  # debris of a crashed run: never listed in the manifest
+        if stale.exists():
+            shutil.rmtree(stale)
+    data.memmap(prefix=tmp)
+    os.replace(tmp, final)
+    return name
+
+
+def _remove_debris(out_dir: Path, manifest: dict) -> None:
+    chunks = out_dir / CHUNKS
+    if not chunks.exists():
+        return
+    committed = {chunk["name"] for chunk in manifest["chunks"]}
+    for entry in chunks.iterdir():
+        if entry.name not in committed:
+            shutil.rmtree(entry) if entry.is_dir() else entry.unlink()
+
+
+def collect_transitions(
+    problem: str,
+    num_transitions: int,
+    out_dir: str | os.PathLike,
+    *,
+    problem_kwargs: dict | None = None,
+    num_workers: int = 1,
+    envs_per_worker: int = 64,
+    frames_per_batch: int = 4096,
+    seed: int = 0,
+    progress: bool = True,
+    verbose: bool = True,
+) -> dict:
+    """Collect ``num_transitions`` uniform-random-policy transitions of ``problem`` into ``out_dir``.
+
+    Resumable: if ``out_dir`` already holds a data set of the same problem, kwargs and seed,
+    only the missing transitions are collected and appended (a target at or below the
+    committed count collects nothing).
+
+    Args:
+        problem: a registered problem name (:func:`~torchrl_voila.envs.make`).
+        num_transitions: target size of the data set.
+        out_dir: the data set folder (created if needed).
+        problem_kwargs: constructor arguments of the problem (JSON-serialisable).
+        num_workers: collector processes (``> 1`` uses ``MultiSyncCollector``).
+        envs_per_worker: batch size of each worker's env (independent episodes; keep
+            ``num_transitions / (envs_per_worker * num_workers)`` above the episode length so
+            the data hold whole episodes, not only their starts).
+        frames_per_batch: transitions per collector batch, i.e. per committed chunk.
+        seed: seed of envs and policy (collection runs in a forked global RNG state, so the
+            caller's torch RNG is left untouched).
+        progress: show a tqdm bar.
+        verbose: print the summary.
+
+    Returns:
+        The summary dict (also saved as ``out_dir/summary.json``).
+
+    Examples:
+        >>> import tempfile
+        >>> folder = tempfile.mkdtemp()
+        >>> summary = collect_transitions("tiger", 64, folder, frames_per_batch=32,
+        ...                               envs_per_worker=4, progress=False, verbose=False)
+        >>> summary["num_transitions"], summary["num_chunks"]
+        (64, 2)
+        >>> len(load_transitions(folder))
+        64
+    """
+    problem_kwargs = dict(problem_kwargs or {})
+    try:
+        json.dumps(problem_kwargs)
+    except TypeError as exc:
+        raise TypeError(f"problem_kwargs must be JSON-serialisable (they go in the manifest): {exc}") from exc
+    for name, value in (("num_transitions", num_transitions), ("num_workers", num_workers),
+                        ("envs_per_worker", envs_per_worker), ("frames_per_batch", frames_per_batch)):
+        if not isinstance(value, int) or value < 1:
+            raise ValueError(f"{name} must be a positive int, got {value!r}")
+    rows_per_step = envs_per_worker * num_workers
+    if frames_per_batch % rows_per_step:
+        # The collector steps all envs together; a batch is a whole number of such steps.
+        frames_per_batch = max(rows_per_step, (frames_per_batch // rows_per_step) * rows_per_step)
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if (out_dir / MANIFEST).exists():
+        manifest = read_manifest(out_dir)
+        _check_compatible(manifest, problem, problem_kwargs, seed, out_dir)
+    else:
+        manifest = _new_manifest(problem, problem_kwargs, seed, envs_per_worker, num_workers, frames_per_batch)
+    _remove_debris(out_dir, manifest)
+
+    committed = manifest["num_transitions"]
+    missing = num_transitions - committed
+    session_start = time.perf_counter()
+    if missing > 0:
+        segment = manifest["num_segments"]
+        segment_seed = seed + SEGMENT_SEED_STRIDE * segment
+        traj_offset = manifest["next_traj_id"]
+        bar = tqdm(total=num_transitions, initial=committed, disable=not progress,
+                   desc=f"collect {problem}", unit="tr", dynamic_ncols=True)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(segment_seed)  # RandomPolicy draws from the global RNG
+            collector = _build_collector(
+                problem, problem_kwargs, envs_per_worker, num_workers, frames_per_batch,
+                total_frames=-(-missing // frames_per_batch) * frames_per_batch, seed=segment_seed,
+            )
+            manifest["num_segments"] = segment + 1
+            try:
+                for batch in collector:
+                    chunk = _to_transitions(batch, traj_offset)[: num_transitions - manifest["num_transitions"]]
+                    layout = _key_layout(chunk)
+                    if manifest["keys"] is None:
+                        manifest["keys"] = layout
+                    elif manifest["keys"] != layout:
+                        raise TransitionDataError(
+                            f"collected keys/shapes {layout} differ from the data set's {manifest['keys']}"
+                        )
+                    name = _write_chunk(out_dir, len(manifest["chunks"]), chunk)
+                    manifest["chunks"].append({"name": name, "num_transitions": chunk.batch_size[0], "segment": segment})
+                    manifest["num_transitions"] += chunk.batch_size[0]
+                    manifest["next_traj_id"] = max(manifest["next_traj_id"], int(chunk["traj_id"].max()) + 1)
+                    manifest["wall_time_s"] += time.perf_counter() - session_start
+                    session_start = time.perf_counter()
+                    atomic_write_json(out_dir / MANIFEST, manifest)  # commit point
+                    bar.update(chunk.batch_size[0])
+                    if manifest["num_transitions"] >= num_transitions:
+                        break
+            finally:
+                collector.shutdown()
+                bar.close()
+    summary = summarize_transitions(out_dir)
+    atomic_write_json(out_dir / SUMMARY, summary)
+    if verbose:
+        print(format_summary(summary))
+    return summary
+
+
+# ---------------------------------------------------------------------------- loading
+def _load_chunks(out_dir: Path, manifest: dict) -> list[TensorDict]:
+    chunks = []
+    for entry in manifest["chunks"]:
+        path = out_dir / CHUNKS / entry["name"]
+        try:
+            chunk = TensorDict.load_memmap(path)
+        except Exception as exc:  # noqa: BLE001 - any failure means the chunk is unreadable
+            raise TransitionDataError(f"cannot read data chunk {path}: {exc}") from exc
+        if chunk.batch_size != torch.Size([entry["num_transitions"]]):
+            raise TransitionDataError(
+                f"data chunk {path} holds {tuple(chunk.batch_size)} rows, the manifest says {entry['num_transitions']}"
+            )
+        chunks.append(chunk)
+    return chunks
+
+
+def load_transitions(
+    out_dir: str | os.PathLike,
+    *,
+    batch_size: int | None = None,
+    scratch_dir: str | os.PathLike | None = None,
+    generator: torch.Generator | None = None,
+) -> TensorDictReplayBuffer:
+    """The committed transitions of ``out_dir`` in a ``TensorDictReplayBuffer``.
+
+    The buffer's ``LazyMemmapStorage`` is a copy (in ``scratch_dir``, default a temp
+    folder): writing to it never touches the data set. ``batch_size`` and ``generator`` set
+    the buffer's default sample size and sampling RNG.
+    """
+    out_dir = Path(out_dir)
+    manifest = read_manifest(out_dir)
+    total = manifest["num_transitions"]
+    if total < 1:
+        raise TransitionDataError(f"the data set at {out_dir} is empty")
+    data = torch.cat(_load_chunks(out_dir, manifest), dim=0)
+    buffer = TensorDictReplayBuffer(
+        storage=LazyMemmapStorage(total, scratch_dir=scratch_dir),
+        sampler=RandomSampler(),
+        batch_size=batch_size,
+        generator=generator,
+    )
+    buffer.extend(data)
+    return buffer
+
+
+# ---------------------------------------------------------------------------- summary
+def summarize_transitions(out_dir: str | os.PathLike) -> dict[str, Any]:
+    """Counts, episodes, per-key shapes and wall time of a data set folder."""
+    out_dir = Path(out_dir)
+    manifest = read_manifest(out_dir)
+    summary: dict[str, Any] = {
+        "problem": manifest["problem"],
+        "problem_kwargs": manifest["problem_kwargs"],
+        "seed": manifest["seed"],
+        "num_transitions": manifest["num_transitions"],
+        "num_chunks": len(manifest["chunks"]),
+        "num_segments": manifest["num_segments"],
+        "num_workers": manifest["num_workers"],
+        "envs_per_worker": manifest["envs_per_worker"],
+        "wall_time_s": round(manifest["wall_time_s"], 3),
+        "transitions_per_s": (
+            round(manifest["num_transitions"] / manifest["wall_time_s"], 1) if manifest["wall_time_s"] > 0 else None
+        ),
+        "keys": manifest["keys"],
+    }
+    if manifest["num_transitions"]:
+        chunks = _load_chunks(out_dir, manifest)
+        traj_id = torch.cat([c["traj_id"] for c in chunks])
+        terminated = torch.cat([c["next", "terminated"].reshape(-1) for c in chunks])
+        truncated = torch.cat([c["next", "truncated"].reshape(-1) for c in chunks])
+        summary.update(
+            num_episodes=int(traj_id.unique().numel()),
+            num_terminated=int(terminated.sum()),
+            num_truncated=int(truncated.sum()),
+        )
+    return summary
+
+
+def format_summary(summary: dict) -> str:
+    lines = [
+        f"data set: {summary['num_transitions']} transitions of {summary['problem']} "
+        f"({summary.get('num_episodes', 0)} episodes, {summary.get('num_terminated', 0)} terminated, "
+        f"{summary.get('num_truncated', 0)} truncated) in {summary['num_chunks']} chunks",
+        f"wall time {summary['wall_time_s']:.1f} s ({summary['transitions_per_s']} transitions/s)",
+    ]
+    for key, layout in (summary["keys"] or {}).items():
+        lines.append(f"  {key:<22} {layout['dtype']:<8} {layout['shape']}")
+    return "\n".join(lines)

@@ -1,0 +1,291 @@
+"""``LearnedPOMDPModel``: VOiLA's neural POMDP model behind the ordinary model contract.
+
+Paper Sec. III-B.2/3: the transition sampler ``s' = f_T(s, a, omega_T)``, the observation
+sampler ``o = f_Z(s', a, omega_Z)`` (``omega ~ N(0, I)``) and the likelihood ``l(s', a, o)``
+are learned from offline data; rewards, terminals, the initial belief, tasks, success and
+leaf heuristics are task knowledge and come from the real problem's model (the *task
+model*). Because it is a :class:`~torchrl_voila.envs.model.POMDPModel`, VOPP, the particle
+filter and :class:`~torchrl_voila.envs.POMDPEnv` use it unchanged. Observations are treated
+as continuous (no ``observation_key``): the planner uses progressive widening.
+
+States and observations cross the networks as flat float vectors
+(:class:`~torchrl_voila.data.SpecCodec` of the task's specs); the networks standardise
+internally with statistics fitted on the training data, which live in their
+``state_dict`` and hence in :meth:`LearnedPOMDPModel.save`'s file.
+"""
+from __future__ import annotations
+
+import importlib
+import os
+from typing import Any
+
+import torch
+from tensordict import TensorDict
+from torch import nn
+
+from torchrl_voila.data.codec import SpecCodec
+from torchrl_voila.envs.model import POMDPModel
+
+__all__ = ["LearnedPOMDPModel"]
+
+_NETWORKS = ("transition_generator", "observation_generator", "likelihood")
+_KIND = "learned_model"
+
+
+def _class_path(module: nn.Module) -> str:
+    cls = type(module)
+    return f"{cls.__module__}:{cls.__qualname__}"
+
+
+def _import_class(path: str) -> type:
+    module_name, _, qualname = path.partition(":")
+    obj: Any = importlib.import_module(module_name)
+    for part in qualname.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+class LearnedPOMDPModel(POMDPModel):
+    """A POMDP model whose dynamics and observations are learned networks.
+
+    Args:
+        task_model: the real problem's model: specs, discount, episode length, tasks,
+            ``initial_belief``, ``reward_and_termination`` (required), ``is_success`` and
+            ``leaf_value`` (when the problem defines its own heuristic; otherwise the default
+            random rollout runs on the *learned* dynamics).
+        transition_generator: ``f_T``, called as ``f(cond=s, action, noise) -> s'`` on flat
+            vectors in data units (e.g. :class:`~torchrl_voila.modules.Generator`).
+        observation_generator: ``f_Z``, ``f(cond=s', action, noise) -> o``.
+        likelihood: ``l(s', a, o) -> logit[N]`` (e.g. :class:`~torchrl_voila.modules.LikelihoodModel`).
+        network_kwargs: constructor kwargs of each network (by name), so :meth:`save` can
+            rebuild them; the trainer fills it in.
+        problem: ``{"name": ..., "kwargs": {...}}`` of the task (lets :meth:`load` rebuild it).
+        device, seed: as for every model (default device: the task model's).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_voila.envs.problems.floor_positioning import FloorPositioning
+        >>> from torchrl_voila.modules import Generator, LikelihoodModel
+        >>> task = FloorPositioning(seed=0)
+        >>> model = LearnedPOMDPModel(
+        ...     task,
+        ...     Generator(2, 2, 9, hidden_dim=16, num_layers=1),
+        ...     Generator(4, 2, 9, hidden_dim=16, num_layers=1),
+        ...     LikelihoodModel(2, 9, 4, hidden_dim=16, num_layers=1),
+        ... )
+        >>> td = model.initial_belief(5)
+        >>> td["action"] = torch.zeros(5, dtype=torch.long)
+        >>> out = model.step(td)
+        >>> out["next", "state", "position"].shape, out["next", "observation"].shape
+        (torch.Size([5, 2]), torch.Size([5, 4]))
+        >>> model.observation_log_prob(out["next", "state"], td["action"], out["next", "observation"]).shape
+        torch.Size([5])
+    """
+
+    def __init__(
+        self,
+        task_model: POMDPModel,
+        transition_generator: nn.Module,
+        observation_generator: nn.Module,
+        likelihood: nn.Module,
+        *,
+        network_kwargs: dict[str, dict] | None = None,
+        problem: dict | None = None,
+        device=None,
+        seed: int | None = 0,
+    ) -> None:
+        if not isinstance(task_model, POMDPModel):
+            raise TypeError(f"LearnedPOMDPModel needs a POMDPModel as task model, got {type(task_model).__name__}")
+        if isinstance(task_model, LearnedPOMDPModel):
+            raise TypeError("the task model of a LearnedPOMDPModel must be the real problem, not another learned model")
+        if type(task_model).reward_and_termination is POMDPModel.reward_and_termination:
+            # Rewards and terminals are task knowledge: the task must expose them.
+            raise TypeError(
+                f"{task_model.name} does not implement reward_and_termination(state, action, next_state), "
+                "which a LearnedPOMDPModel takes its rewards and terminals from"
+            )
+        device = task_model.device if device is None else torch.device(device)
+        super().__init__(device=device, seed=seed)
+        self.task_model = task_model.to(device)
+        self.state_spec = self.task_model.state_spec
+        self.action_spec = self.task_model.action_spec
+        self.observation_spec = self.task_model.observation_spec
+        self.task_spec = self.task_model.task_spec
+        self.discount = self.task_model.discount
+        self.max_episode_steps = self.task_model.max_episode_steps
+        self.rollout_depth = self.task_model.rollout_depth
+        self._build_codecs()
+        self.transition_generator = transition_generator.to(device).eval()
+        self.observation_generator = observation_generator.to(device).eval()
+        self.likelihood = likelihood.to(device).eval()
+        for net in (self.transition_generator, self.observation_generator, self.likelihood):
+            if hasattr(net, "check_input_values"):
+                net.check_input_values = False  # the model validates once, at its public entry points
+            net.requires_grad_(False)
+        self.network_kwargs = {name: dict(kw) for name, kw in (network_kwargs or {}).items()}
+        self.problem = dict(problem) if problem is not None else None
+        self._check_network_dims()
+
+    def _build_codecs(self) -> None:
+        self.state_codec = SpecCodec(self.state_spec)
+        self.observation_codec = SpecCodec(self.observation_spec)
+
+    def _check_network_dims(self) -> None:
+        expected = {
+            "transition_generator": ("sample_dim", self.state_codec.dim, "cond_dim", self.state_codec.dim),
+            "observation_generator": ("sample_dim", self.observation_codec.dim, "cond_dim", self.state_codec.dim),
+            "likelihood": ("obs_dim", self.observation_codec.dim, "state_dim", self.state_codec.dim),
+        }
+        for name, (out_attr, out_dim, in_attr, in_dim) in expected.items():
+            net = getattr(self, name)
+            for attr, dim in ((out_attr, out_dim), (in_attr, in_dim)):
+                if hasattr(net, attr) and getattr(net, attr) != dim:
+                    raise ValueError(
+                        f"LearnedPOMDPModel: {name}.{attr} is {getattr(net, attr)}, but the task "
+                        f"{self.task_model.name} needs {dim} (state dim {self.state_codec.dim}, "
+                        f"observation dim {self.observation_codec.dim})"
+                    )
+        num_actions = getattr(self.transition_generator, "num_actions", self.num_actions)
+        if num_actions != self.num_actions:
+            raise ValueError(f"LearnedPOMDPModel: networks take {num_actions} actions, the task has {self.num_actions}")
+
+    @property
+    def name(self) -> str:
+        return f"Learned{self.task_model.name}"
+
+    # ------------------------------------------------------------------ device
+    def to(self, device) -> "LearnedPOMDPModel":
+        device = torch.device(device)
+        if device == self.device:
+            return self
+        self.task_model = self.task_model.to(device)
+        super().to(device)
+        self._build_codecs()
+        return self
+
+    # ------------------------------------------------------------------ task knowledge
+    def _sample_task(self, n, generator):
+        return self.task_model._sample_task(n, generator)
+
+    def _initial_belief(self, n, task, generator):
+        return self.task_model._initial_belief(n, task, generator)
+
+    def reward_and_termination(self, state, action, next_state):
+        return self.task_model.reward_and_termination(state, action, next_state)
+
+    def _is_success(self, state):
+        return self.task_model._is_success(state)
+
+    def _leaf_value(self, state, depth, generator):
+        if type(self.task_model)._leaf_value is POMDPModel._leaf_value:
+            # The task has no heuristic of its own: roll out on the learned dynamics.
+            return super()._leaf_value(state, depth, generator)
+        return self.task_model._leaf_value(state, depth, generator)
+
+    # ------------------------------------------------------------------ learned parts
+    def _noise(self, n: int, dim: int, generator: torch.Generator) -> torch.Tensor:
+        # Drawn on the generator's device (a CPU generator may drive a CUDA model).
+        return torch.randn(n, dim, generator=generator, device=generator.device).to(self.device)
+
+    @torch.no_grad()
+    def _step(self, state, action, generator):
+        n = action.shape[0]
+        state_vector = self.state_codec.encode(state)
+        omega_t = self._noise(n, self.state_codec.dim, generator)
+        next_vector = self.transition_generator(state_vector, action, omega_t)  # s' = f_T(s, a, omega_T)
+        next_state = self.state_codec.decode(next_vector)
+        # Condition f_Z on the state actually returned (projected into the state space).
+        next_vector = self.state_codec.encode(next_state)
+        omega_z = self._noise(n, self.observation_codec.dim, generator)
+        observation = self.observation_codec.decode(self.observation_generator(next_vector, action, omega_z))
+        reward, terminated = self.task_model.reward_and_termination(state, action, next_state)
+        return TensorDict(
+            {
+                "state": next_state,
+                "observation": observation,
+                "reward": reward.float(),
+                "terminated": terminated.bool(),
+            },
+            batch_size=[n],
+            device=self.device,
+        )
+
+    @torch.no_grad()
+    def _observation_log_prob(self, next_state, action, observation):
+        # l(s', a, o): an unnormalised log-likelihood; exp(l) are relative particle weights.
+        state_vector = self.state_codec.encode(next_state)
+        observation_vector = self.observation_codec.encode(observation)
+        return self.likelihood(state_vector, action, observation_vector).float()
+
+    # ------------------------------------------------------------------ persistence
+    def state_dict(self) -> dict[str, Any]:
+        """Everything :meth:`load` needs: network classes, kwargs and weights, dims, problem."""
+        missing = [name for name in _NETWORKS if name not in self.network_kwargs]
+        if missing:
+            raise ValueError(
+                f"LearnedPOMDPModel cannot be saved without the constructor kwargs of {missing}: "
+                "pass network_kwargs={name: {...}} when building it"
+            )
+        return {
+            "networks": {
+                name: {
+                    "class": _class_path(getattr(self, name)),
+                    "kwargs": self.network_kwargs[name],
+                    "state_dict": {k: v.detach().cpu() for k, v in getattr(self, name).state_dict().items()},
+                }
+                for name in _NETWORKS
+            },
+            "state_dim": self.state_codec.dim,
+            "observation_dim": self.observation_codec.dim,
+            "num_actions": self.num_actions,
+            "problem": self.problem,
+        }
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write the model atomically to ``path`` (restore with :meth:`load`)."""
+        from torchrl_voila.trainers.checkpoint import save_checkpoint
+
+        save_checkpoint(path, self.state_dict(), kind=_KIND)
+
+    @classmethod
+    def load(
+        cls,
+        path: str | os.PathLike,
+        task_model: POMDPModel | None = None,
+        *,
+        device=None,
+        seed: int | None = 0,
+    ) -> "LearnedPOMDPModel":
+        """Restore a model saved by :meth:`save`.
+
+        ``task_model`` defaults to the problem recorded in the file (``make_model(name, **kwargs)``).
+        A damaged file raises :class:`~torchrl_voila.trainers.checkpoint.CheckpointError` naming it.
+        """
+        from torchrl_voila.envs.registry import make_model
+        from torchrl_voila.trainers.checkpoint import CheckpointError, load_checkpoint
+
+        state = load_checkpoint(path, kind=_KIND)
+        problem = state.get("problem")
+        if task_model is None:
+            if not problem:
+                raise ValueError(f"{path} records no problem: pass the task model to LearnedPOMDPModel.load")
+            task_model = make_model(problem["name"], **problem.get("kwargs", {}))
+        if device is not None:
+            task_model = task_model.to(device)
+        networks, kwargs = {}, {}
+        for name in _NETWORKS:
+            entry = state["networks"][name]
+            try:
+                net = _import_class(entry["class"])(**entry["kwargs"])
+                net.load_state_dict(entry["state_dict"])
+            except Exception as exc:  # noqa: BLE001 - report which network does not fit
+                raise CheckpointError(f"{path}: cannot rebuild network {name!r} ({entry['class']}): {exc}") from exc
+            networks[name], kwargs[name] = net, entry["kwargs"]
+        model = cls(task_model, **networks, network_kwargs=kwargs, problem=problem, device=device, seed=seed)
+        if (model.state_codec.dim, model.observation_codec.dim) != (state["state_dim"], state["observation_dim"]):
+            raise ValueError(
+                f"{path} was trained for state dim {state['state_dim']} and observation dim "
+                f"{state['observation_dim']}, but {task_model.name} has {model.state_codec.dim} and "
+                f"{model.observation_codec.dim}"
+            )
+        return model

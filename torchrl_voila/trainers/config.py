@@ -1,0 +1,89 @@
+"""Configuration of VOiLA training: the stages, their networks and the hyperparameters."""
+from __future__ import annotations
+
+import dataclasses
+
+__all__ = ["STAGES", "STAGE_NETWORKS", "ARCHITECTURE_FIELDS", "TrainingConfig", "build_networks"]
+
+STAGES = ("diffusion", "distill", "likelihood")
+#: Networks trained by each stage.
+STAGE_NETWORKS = {
+    "diffusion": ("transition_denoiser", "observation_denoiser"),
+    "distill": ("transition_generator", "observation_generator"),
+    "likelihood": ("likelihood",),
+}
+#: Config fields a resumed run must share with the run that wrote its checkpoints.
+ARCHITECTURE_FIELDS = ("hidden_dim", "num_layers", "seed", "num_ode_steps", "distill_noise_draws")
+
+
+@dataclasses.dataclass
+class TrainingConfig:
+    """Hyperparameters of VOiLA training (defaults: ~3-4 minutes on a 2-core CPU for FloorPositioning).
+
+    The paper gives no training hyperparameters; :meth:`large` is the networks' default
+    width (256) with ten times the steps, for a GPU.
+    """
+
+    diffusion_steps: int = 4000
+    distill_steps: int = 3000
+    likelihood_steps: int = 3000
+    batch_size: int = 256
+    #: in-batch InfoNCE scores an N x N matrix: cost grows ~N^2 (256 is ~20x slower than 64 on CPU)
+    likelihood_batch_size: int = 64
+    learning_rate: float = 1e-3
+    grad_clip: float | None = 1.0
+    hidden_dim: int = 128
+    num_layers: int = 3
+    num_ode_steps: int = 32
+    #: teacher ODE samples precomputed per transition for distillation (0: run the ODE every step)
+    distill_noise_draws: int = 1
+    checkpoint_every: int = 500
+    log_every: int = 50
+    seed: int = 0
+    device: str = "cpu"
+
+    @classmethod
+    def large(cls, **overrides) -> "TrainingConfig":
+        """Wider networks and longer training (GPU scale)."""
+        base = dict(diffusion_steps=40_000, distill_steps=30_000, likelihood_steps=30_000, batch_size=1024,
+                    likelihood_batch_size=256, hidden_dim=256, distill_noise_draws=8, checkpoint_every=2000)
+        base.update(overrides)
+        return cls(**base)
+
+    def steps(self, stage: str) -> int:
+        return int(getattr(self, f"{stage}_steps"))
+
+    def validate(self) -> "TrainingConfig":
+        for field in ("diffusion_steps", "distill_steps", "likelihood_steps"):
+            if int(getattr(self, field)) < 0:
+                raise ValueError(f"{field} must be >= 0, got {getattr(self, field)}")
+        for field in ("batch_size", "hidden_dim", "num_layers", "num_ode_steps", "checkpoint_every", "log_every"):
+            if int(getattr(self, field)) < 1:
+                raise ValueError(f"{field} must be >= 1, got {getattr(self, field)}")
+        if self.likelihood_batch_size < 2:
+            raise ValueError(f"likelihood_batch_size must be >= 2 (in-batch negatives), got {self.likelihood_batch_size}")
+        if self.distill_noise_draws < 0:
+            raise ValueError(f"distill_noise_draws must be >= 0, got {self.distill_noise_draws}")
+        if not self.learning_rate > 0:
+            raise ValueError(f"learning_rate must be positive, got {self.learning_rate}")
+        return self
+
+
+# ---------------------------------------------------------------------------- networks
+def build_networks(state_dim: int, observation_dim: int, num_actions: int, config: TrainingConfig) -> dict:
+    """``{name: (network, constructor kwargs)}`` of the five VOiLA networks (untrained)."""
+    from torchrl_voila.modules.networks import Denoiser, Generator, LikelihoodModel
+
+    width = dict(hidden_dim=config.hidden_dim, num_layers=config.num_layers)
+    specs = {
+        "transition_denoiser": (Denoiser, dict(sample_dim=state_dim, cond_dim=state_dim)),
+        "observation_denoiser": (Denoiser, dict(sample_dim=observation_dim, cond_dim=state_dim)),
+        "transition_generator": (Generator, dict(sample_dim=state_dim, cond_dim=state_dim)),
+        "observation_generator": (Generator, dict(sample_dim=observation_dim, cond_dim=state_dim)),
+        "likelihood": (LikelihoodModel, dict(state_dim=state_dim, obs_dim=observation_dim)),
+    }
+    out = {}
+    for name, (cls, kwargs) in specs.items():
+        kwargs = dict(kwargs, num_actions=num_actions, **width)
+        out[name] = (cls(**kwargs).to(config.device), kwargs)
+    return out

@@ -1,0 +1,225 @@
+"""One training stage of VOiLA: its losses, its minibatch buffer and its checkpointed loop.
+
+The loop samples minibatches from a :class:`~torchrl.data.TensorDictReplayBuffer`
+(``RandomSampler`` with the stage's own ``torch.Generator``), sums the stage's ``loss_*``
+entries, steps Adam, logs metrics, and every ``checkpoint_every`` steps (and at the end)
+writes networks, optimizer, step and RNG states atomically, so a resumed stage continues
+exactly where the uninterrupted one would be.
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+from typing import Callable
+
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
+from tqdm.auto import tqdm
+
+from torchrl_voila.trainers.checkpoint import (
+    CheckpointError,
+    capture_rng_state,
+    restore_rng_state,
+    save_checkpoint,
+)
+from torchrl_voila.trainers.config import STAGE_NETWORKS, STAGES, TrainingConfig
+
+__all__ = ["train_stage", "fit_normalization", "restore_networks"]
+
+
+def _replay_buffer(data: TensorDict, batch_size: int, generator: torch.Generator) -> TensorDictReplayBuffer:
+    buffer = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(data.batch_size[0], device=data.device),
+        sampler=RandomSampler(),
+        batch_size=batch_size,
+        generator=generator,
+    )
+    buffer.extend(data)
+    return buffer
+
+
+def _generator(seed: int, device) -> torch.Generator:
+    gen = torch.Generator(device=device)
+    gen.manual_seed(int(seed))
+    return gen
+
+
+def _stage_seed(config: TrainingConfig, stage: str, purpose: int) -> int:
+    # Distinct, reproducible streams per stage and purpose (sampling, loss noise, teacher noise).
+    return config.seed * 1_000 + STAGES.index(stage) * 10 + purpose
+
+
+# ---------------------------------------------------------------------------- one stage
+def _stage_losses(stage: str, nets: dict, teachers: dict, config: TrainingConfig, loss_rng: torch.Generator):
+    from torchrl_voila.objectives import ContrastiveLikelihoodLoss, DiffusionLoss, DistillationLoss
+
+    if stage == "diffusion":
+        transition = DiffusionLoss(nets["transition_denoiser"], generator=loss_rng)
+        transition.set_keys(sample="next_state", cond="state", action="action")
+        observation = DiffusionLoss(nets["observation_denoiser"], generator=loss_rng)
+        observation.set_keys(sample="observation", cond="next_state", action="action")
+        return {"transition": transition, "observation": observation}
+    if stage == "distill":
+        transition = DistillationLoss(
+            nets["transition_generator"], teachers["transition_denoiser"], config.num_ode_steps, noise_generator=loss_rng
+        )
+        transition.set_keys(cond="state", action="action", noise="transition_noise", teacher_sample="transition_teacher")
+        observation = DistillationLoss(
+            nets["observation_generator"], teachers["observation_denoiser"], config.num_ode_steps, noise_generator=loss_rng
+        )
+        observation.set_keys(
+            cond="next_state", action="action", noise="observation_noise", teacher_sample="observation_teacher"
+        )
+        return {"transition": transition, "observation": observation}
+    likelihood = ContrastiveLikelihoodLoss(nets["likelihood"])
+    likelihood.set_keys(next_state="next_state", action="action", observation="observation")
+    return {"likelihood": likelihood}
+
+
+def _distillation_set(data: TensorDict, losses: dict, config: TrainingConfig, progress: bool) -> TensorDict:
+    """``distill_noise_draws`` copies of the data with fixed noise and the teacher's samples."""
+    draws = config.distill_noise_draws
+    repeated = data.select("state", "action", "next_state").repeat(draws)
+    teacher_rng = _generator(_stage_seed(config, "distill", 3), repeated.device)
+    for loss in losses.values():
+        saved, loss.rng = loss.rng, teacher_rng  # the teacher set has its own fixed noise stream
+        try:
+            loss.precompute_teacher(repeated, progress=progress)
+        finally:
+            loss.rng = saved
+    return repeated
+
+
+def train_stage(
+    stage: str,
+    data: TensorDict,
+    nets: dict,
+    teachers: dict,
+    config: TrainingConfig,
+    checkpoint_path: Path,
+    checkpoint: dict | None,
+    loggers: list,
+    progress: bool,
+    on_step: Callable | None,
+) -> dict:
+    """Train ``stage``'s networks (in ``nets``) on ``data`` to ``config.steps(stage)`` steps.
+
+    ``teachers`` holds the frozen denoisers (and their checkpoint step) for ``distill``;
+    ``checkpoint`` is the stage's last checkpoint to resume from (``None``: start at step 0).
+    Returns the stage's steps, wall time, steps/s and last metrics.
+    """
+    device = torch.device(config.device)
+    total_steps = config.steps(stage)
+    trained = {name: nets[name] for name in STAGE_NETWORKS[stage]}
+    for net in trained.values():
+        net.train()
+    sample_rng = _generator(_stage_seed(config, stage, 1), device)
+    loss_rng = _generator(_stage_seed(config, stage, 2), device)
+    losses = _stage_losses(stage, nets, teachers, config, loss_rng)
+    precompute_start = time.perf_counter()
+    if stage == "distill" and config.distill_noise_draws > 0:
+        data = _distillation_set(data, losses, config, progress)
+    precompute_time = time.perf_counter() - precompute_start
+    batch_size = config.likelihood_batch_size if stage == "likelihood" else config.batch_size
+    buffer = _replay_buffer(data, batch_size, sample_rng)
+    parameters = [p for net in trained.values() for p in net.parameters()]
+    optimizer = torch.optim.Adam(parameters, lr=config.learning_rate)
+    generators = {"sampler": sample_rng, "loss": loss_rng}
+
+    step, wall_time, metrics = 0, 0.0, {}
+    if checkpoint is not None:
+        for name, net in trained.items():
+            _load_weights(net, checkpoint, name, stage)
+        optimizer.load_state_dict(checkpoint["optimizer"])
+        restore_rng_state(checkpoint["rng"], generators)
+        step, wall_time, metrics = checkpoint["step"], checkpoint["wall_time_s"], checkpoint["metrics"]
+
+    def save(at_step: int, elapsed: float) -> None:
+        state = {
+            "stage": stage,
+            "step": at_step,
+            "total_steps": total_steps,
+            "networks": {name: net.state_dict() for name, net in trained.items()},
+            "optimizer": optimizer.state_dict(),
+            "rng": capture_rng_state(generators),
+            "config": dataclasses.asdict(config),
+            "wall_time_s": elapsed,
+            "metrics": metrics,
+        }
+        if stage == "distill":
+            state["teacher_step"] = teachers["step"]
+        save_checkpoint(checkpoint_path, state, kind="stage")
+
+    start_step, session_start = step, time.perf_counter()
+    bar = tqdm(total=total_steps, initial=step, desc=f"train {stage}", disable=not progress, dynamic_ncols=True)
+    try:
+        while step < total_steps:
+            batch = buffer.sample()
+            outputs = {name: loss(batch) for name, loss in losses.items()}
+            total = sum(out[loss.loss_key] for out, loss in zip(outputs.values(), losses.values()))
+            optimizer.zero_grad(set_to_none=True)
+            total.backward()
+            if config.grad_clip is not None:
+                torch.nn.utils.clip_grad_norm_(parameters, config.grad_clip)
+            optimizer.step()
+            step += 1
+            bar.update(1)
+            if step % config.log_every == 0 or step == total_steps:
+                metrics = {
+                    f"{key}_{name}" if len(losses) > 1 else key: float(value.detach())
+                    for name, out in outputs.items()
+                    for key, value in out.items()
+                }
+                for logger in loggers:
+                    for key, value in metrics.items():
+                        logger.log_scalar(f"{stage}/{key}", value, step=step)
+                bar.set_postfix({k: f"{v:.4g}" for k, v in metrics.items() if k.startswith("loss")})
+            if step % config.checkpoint_every == 0 or step == total_steps:
+                save(step, wall_time + time.perf_counter() - session_start)
+            if on_step is not None:
+                on_step(stage, step, metrics)
+    finally:
+        bar.close()
+    session_time = time.perf_counter() - session_start
+    for net in trained.values():
+        net.eval()
+    session_steps = step - start_step
+    return {
+        "steps": step,
+        "wall_time_s": round(wall_time + session_time, 3),
+        "session_steps": session_steps,
+        "steps_per_s": round(session_steps / session_time, 2) if session_steps and session_time > 0 else None,
+        "batch_size": batch_size,
+        "teacher_precompute_s": round(precompute_time, 3) if stage == "distill" else None,
+        "metrics": metrics,
+    }
+
+
+# ---------------------------------------------------------------------------- weights and statistics
+def _load_weights(net: torch.nn.Module, checkpoint: dict, name: str, stage: str) -> None:
+    try:
+        net.load_state_dict(checkpoint["networks"][name])
+    except (KeyError, RuntimeError) as exc:  # e.g. a checkpoint of another architecture
+        raise CheckpointError(
+            f"the {stage} checkpoint does not fit network {name!r} of this run ({exc}); "
+            "retrain that stage (resume=False) or use another run folder"
+        ) from exc
+
+
+def restore_networks(nets: dict, checkpoint: dict, stage: str) -> None:
+    for name in STAGE_NETWORKS[stage]:
+        _load_weights(nets[name], checkpoint, name, stage)
+        nets[name].eval()
+
+
+def fit_normalization(nets: dict, data: TensorDict, stage: str) -> None:
+    if stage == "diffusion":
+        nets["transition_denoiser"].fit_normalization(data["next_state"], data["state"])
+        nets["observation_denoiser"].fit_normalization(data["observation"], data["next_state"])
+    elif stage == "distill":  # the student works in its teacher's standardised space
+        nets["transition_generator"].copy_normalization(nets["transition_denoiser"])
+        nets["observation_generator"].copy_normalization(nets["observation_denoiser"])
+    else:
+        nets["likelihood"].fit_normalization(data["next_state"], data["observation"])
