@@ -350,7 +350,7 @@ def reference_heuristic(state, n, gamma):
 
 @pytest.mark.parametrize("n, m", [(6, 4), (20, 20)])
 def test_leaf_value_matches_scalar_reference(n, m):
-    model = MARS(n, m, seed=0)
+    model = MARS(n, m, seed=0, heuristic="vopp")
     state = random_states(model, 1500, torch.Generator().manual_seed(n))
     value = model.leaf_value(state)
     assert value.shape == (1500,) and value.dtype == torch.float32
@@ -358,7 +358,8 @@ def test_leaf_value_matches_scalar_reference(n, m):
     assert torch.allclose(value, expected.float(), atol=1e-4)
 
 
-def test_leaf_value_hand_cases(model):
+def test_leaf_value_hand_cases():
+    model = MARS(5, 3, seed=0, heuristic="vopp")
     g = GAMMA
     # both on the same good rock: 12 in total, not 2 * max(12 g, 10)
     both = make_state(model, [(2, 2), (2, 2)], ROCKS, [1, 0, 0])
@@ -373,6 +374,50 @@ def test_leaf_value_hand_cases(model):
     far = make_state(model, [(0, 0), (-1, -1)], ROCKS, [0, 0, 0], last=(check(1), check(0)))
     assert model.leaf_value(far).item() == pytest.approx(10 * g**4 - 3)
     assert model.leaf_value(make_state(model, [(-1, -1), (-1, -1)], ROCKS, [1, 1, 1])).item() == 0.0
+
+
+def reference_rock_then_exit(state, n, gamma):
+    """Plain scalar exit-aware heuristic (MARS's default), one state."""
+    ax, ay = state["agent_x"].tolist(), state["agent_y"].tolist()
+    good, last = state["rock_good"].tolist(), state["last_action"].tolist()
+    rx, ry = state["rock_x"].tolist(), state["rock_y"].tolist()
+    value = 0.0
+    for i in range(2):
+        if ax[i] < 0:
+            continue
+        best = 10 * gamma ** (n - 1 - ax[i])  # exit now
+        for j in range(len(rx)):
+            if good[j]:
+                d = abs(ax[i] - rx[j]) + abs(ay[i] - ry[j])
+                best = max(best, 10 * gamma**d + 10 * gamma ** (d + 1 + n - 1 - rx[j]))
+        value += best
+        if last[i] >= 5:
+            j = last[i] - 5
+            value -= max(0, abs(ax[i] - rx[j]) + abs(ay[i] - ry[j]) - 2)
+    return value
+
+
+@pytest.mark.parametrize("n, m", [(6, 4), (20, 20)])
+def test_default_exit_aware_leaf_value_matches_scalar_reference(n, m):
+    model = MARS(n, m, seed=0)
+    assert model.heuristic == "rock_then_exit"
+    state = random_states(model, 1500, torch.Generator().manual_seed(n + 1))
+    value = model.leaf_value(state)
+    expected = torch.tensor([reference_rock_then_exit(state[i], n, model.discount) for i in range(1500)])
+    assert torch.allclose(value, expected.float(), atol=1e-4)
+
+
+def test_exit_aware_leaf_value_hand_cases(model):
+    g = GAMMA
+    # agent 0 on good rock 0 at (2, 2): sample now (+10), then 3 columns and EAST: 10 g^3 more
+    # (better than exiting now, 10 g^2); agent 1 exited.
+    on_rock = make_state(model, [(2, 2), (-1, -1)], ROCKS, [1, 0, 0])
+    assert model.leaf_value(on_rock).item() == pytest.approx(10 + 10 * g**3)
+    # no good rock: exit now, per agent on the map
+    none = make_state(model, [(1, 0), (4, 4)], ROCKS, [0, 0, 0])
+    assert model.leaf_value(none).item() == pytest.approx(10 * g**3 + 10)
+    with pytest.raises(ValueError, match="heuristic"):
+        MARS(5, 3, heuristic="nope")
 
 
 # ---------------------------------------------------------------------------- rejuvenation

@@ -30,7 +30,7 @@ def run(args: argparse.Namespace) -> int:
     elapsed = time.perf_counter() - start
     print(
         f"{args.problem} with {args.planner} ({args.budget:g} s/step): discounted return "
-        f"{result.discounted_return:.2f} in {result.steps} steps, "
+        f"{result.discounted_return:.2f} in {result.num_steps} steps, "
         f"{'success' if result.success else 'no success'} ({elapsed:.1f} s)"
     )
     return 0

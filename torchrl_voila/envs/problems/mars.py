@@ -55,6 +55,8 @@ HALF_EFFICIENCY_DISTANCE = 20.0
 HEURISTIC_ROCK_VALUE = 12.0
 HEURISTIC_SENSE_PENALTY = 1.0
 HEURISTIC_SENSE_HINGE = 2
+#: Leaf heuristics: the default exit-aware one, and VOPP's (benchmarks.md) for fidelity.
+HEURISTICS = ("rock_then_exit", "vopp")
 
 
 def default_episode_steps(n: int) -> int:
@@ -113,10 +115,14 @@ class MARS(POMDPModel):
         discount: float = 0.983,
         max_episode_steps: int | None = None,
         *,
+        heuristic: str = "rock_then_exit",
         device="cpu",
         seed: int | None = 0,
     ) -> None:
         super().__init__(device=device, seed=seed)
+        if heuristic not in HEURISTICS:
+            raise ValueError(f"heuristic must be one of {HEURISTICS}, got {heuristic!r}")
+        self.heuristic = heuristic
         n, m = int(n), int(m)
         if n < 3:
             raise ValueError(f"MARS needs a grid side n >= 3 (start cells (0, n//2 +- 1)), got n={n}")
@@ -176,6 +182,12 @@ class MARS(POMDPModel):
         rock_term[self._far_distance] = 0.0
         self._rock_term = rock_term.to(device=dev, dtype=torch.float32)
         self._exit_term = (EXIT_REWARD * powers[:n]).to(device=dev, dtype=torch.float32)
+        # "rock_then_exit": gamma^d by Manhattan distance (0 at the far entry), and the
+        # discounted exit bonus 1 + gamma^(n - x_rock) of a rock's column.
+        discount_power = powers.clone()
+        discount_power[self._far_distance] = 0.0
+        self._discount_power = discount_power.to(device=dev, dtype=torch.float32)
+        self._rock_exit_bonus = (1.0 + powers[1 : n + 1].flip(0)).to(device=dev, dtype=torch.float32)
 
     # ------------------------------------------------------------------ joint action / observation
     def encode_action(self, agent0: torch.Tensor, agent1: torch.Tensor) -> torch.Tensor:
@@ -344,7 +356,49 @@ class MARS(POMDPModel):
 
     # ------------------------------------------------------------------ heuristics
     def _leaf_value(self, state, depth, generator):
-        """VOPP's ``_greedy_heuristic_simple`` (benchmarks.md section 2); ``depth`` is unused.
+        if self.heuristic == "rock_then_exit":
+            return self._rock_then_exit_value(state)
+        return self._vopp_heuristic_value(state)
+
+    def _rock_then_exit_value(self, state):
+        """Exit-aware greedy heuristic (the default; ``depth`` is unused).
+
+        VOPP's heuristic values exiting only once no good rock is left, so a short search
+        never sees the +10 exits behind a 20-column walk: on a CPU budget the rovers wander.
+        Here each agent on the map is worth the better of exiting now, ``10 gamma^(n-1-x)``,
+        and walking to one good rock r (Manhattan d_r), sampling it and then exiting:
+        ``10 gamma^d_r (1 + gamma^(n - x_r))``. It is the exact return of a plan that is
+        feasible when the particle's rock states are known (two agents may count the same
+        rock, the one optimistic bit), minus the same sense-far penalty as VOPP's.
+        """
+        x, y = state["agent_x"], state["agent_y"]
+        rock_x, rock_y, good = state["rock_x"], state["rock_y"], state["rock_good"]
+        alive = x >= 0
+        far = (~good).to(torch.int16).mul_(self._far_distance)
+        bonus = _lookup(self._rock_exit_bonus, rock_x)  # [N, m]: 1 + gamma^(n - x_r)
+        columns_to_exit = (self.n - 1 - x).clamp_(0, self.n - 1)
+        exit_now = _lookup(self._exit_term, columns_to_exit)  # [N, 2]
+        per_agent = []
+        for i in range(NUM_AGENTS):  # two agents; every op is over contiguous [N, m]
+            distance = (x[:, i : i + 1] - rock_x).abs_().add_((y[:, i : i + 1] - rock_y).abs_()).add_(far)
+            distance = distance.clamp_max_(self._far_distance)
+            via_rock = (_lookup(self._discount_power, distance) * bonus).amax(-1) * GOOD_ROCK_REWARD
+            per_agent.append(torch.maximum(via_rock, exit_now[:, i]) * alive[:, i])
+        value = per_agent[0] + per_agent[1]
+        return value - self._sense_far_penalty(state, alive)
+
+    def _sense_far_penalty(self, state, alive):
+        x, y = state["agent_x"], state["agent_y"]
+        last = state["last_action"].long()
+        sensing = alive & (last >= FIRST_CHECK)
+        target = (last - FIRST_CHECK).clamp_(min=0)
+        rock_x, rock_y = state["rock_x"], state["rock_y"]
+        sense_distance = (x - rock_x.gather(1, target)).abs_() + (y - rock_y.gather(1, target)).abs_()
+        over = (sense_distance - HEURISTIC_SENSE_HINGE).clamp_(min=0) * sensing
+        return HEURISTIC_SENSE_PENALTY * (over[:, 0] + over[:, 1])
+
+    def _vopp_heuristic_value(self, state):
+        """VOPP's ``_greedy_heuristic_simple`` (benchmarks.md section 2; ``heuristic="vopp"``).
 
         Per agent on the map: ``12 * gamma^d`` to its nearest good rock (Manhattan d;
         ``max(12 gamma, 10)`` at d = 0; 12 in total when both stand on the same good rock),
@@ -373,13 +427,7 @@ class MARS(POMDPModel):
         on_rock = alive & (nearest == 0)
         shared = on_rock[:, 0] & on_rock[:, 1] & (x[:, 0] == x[:, 1]) & (y[:, 0] == y[:, 1])
         value = torch.where(shared, HEURISTIC_ROCK_VALUE, value)
-
-        last = state["last_action"].long()
-        sensing = alive & (last >= FIRST_CHECK)
-        target = (last - FIRST_CHECK).clamp_(min=0)
-        sense_distance = (x - rock_x.gather(1, target)).abs_() + (y - rock_y.gather(1, target)).abs_()
-        over = (sense_distance - HEURISTIC_SENSE_HINGE).clamp_(min=0) * sensing
-        value = value - HEURISTIC_SENSE_PENALTY * (over[:, 0] + over[:, 1])
+        value = value - self._sense_far_penalty(state, alive)
 
         columns_to_exit = (self.n - 1 - x).clamp_(0, self.n - 1)
         exit_term = _lookup(self._exit_term, columns_to_exit) * alive
