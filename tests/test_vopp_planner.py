@@ -1,0 +1,324 @@
+"""VOPP end to end: values against exact ones, sensible Tiger play, determinism, a full tree,
+one action, partial termination at the last depth, batches of roots, rollout and Collector."""
+import math
+from functools import lru_cache
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.collectors import Collector
+from torchrl.data import Categorical, Composite
+
+from torchrl_voila.envs import POMDPInputError, make
+from torchrl_voila.envs.model import POMDPModel
+from torchrl_voila.envs.problems import Tiger
+from torchrl_voila.envs.problems.tiger import LISTEN, OPEN_LEFT, OPEN_RIGHT
+from torchrl_voila.planners import VOPPConfig, VOPPPlanner, plan
+from torchrl_voila.planners.vopp import DIAGNOSTIC_KEYS
+
+TIGER_OPTIMUM = 19.37  # V*(uniform), infinite horizon (benchmarks.md 4a)
+DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """VOPP's tensors are small: one intra-op thread avoids oversubscription on a busy CPU."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def tiger_belief(p_left: float, num_particles: int = 2000, device="cpu") -> TensorDict:
+    """A [1, P] belief with exactly round(p_left * P) particles behind the left door."""
+    left = round(p_left * num_particles)
+    tiger = torch.cat([torch.zeros(left, dtype=torch.long), torch.ones(num_particles - left, dtype=torch.long)])
+    belief = TensorDict({"state": TensorDict({"tiger": tiger}, [num_particles])}, [num_particles]).unsqueeze(0)
+    return belief.to(device)
+
+
+@lru_cache(None)
+def tiger_exact_value(p_left: float, horizon: int, gamma: float = 0.95, accuracy: float = 0.85) -> float:
+    """Finite-horizon optimal value by belief-space dynamic programming (leaf value 0)."""
+    if horizon == 0:
+        return 0.0
+    hear_left = p_left * accuracy + (1 - p_left) * (1 - accuracy)
+    after_left = round(p_left * accuracy / hear_left, 12)
+    after_right = round(p_left * (1 - accuracy) / (1 - hear_left), 12)
+    listen = -1 + gamma * (
+        hear_left * tiger_exact_value(after_left, horizon - 1) + (1 - hear_left) * tiger_exact_value(after_right, horizon - 1)
+    )
+    reset = gamma * tiger_exact_value(0.5, horizon - 1)
+    open_left = p_left * -100 + (1 - p_left) * 10 + reset
+    open_right = (1 - p_left) * -100 + p_left * 10 + reset
+    return max(listen, open_left, open_right)
+
+
+def run(model, belief, seed=0, **config):
+    return plan(model, belief, generator=torch.Generator().manual_seed(seed), **config)
+
+
+# ---------------------------------------------------------------------- values
+@pytest.mark.parametrize("horizon", [2, 3])
+def test_tiger_value_matches_exact_finite_horizon_value(horizon):
+    # Fixed depth: every iteration searches to `horizon` (beta large); the tree fills that depth.
+    model = Tiger(seed=0)
+    _, info = run(model, tiger_belief(0.5), num_iterations=40, num_simulations=2000, max_depth=horizon,
+                  depth_beta=float(horizon))
+    assert abs(info["root_value"].item() - tiger_exact_value(0.5, horizon)) < 0.15
+
+
+def test_tiger_value_rises_toward_the_optimum_with_more_iterations():
+    model = Tiger(seed=0)
+    values = [run(model, tiger_belief(0.5), num_iterations=k, num_simulations=300)[1]["root_value"].item()
+              for k in (3, 10, 25)]
+    assert values[0] < values[1] < values[2] < TIGER_OPTIMUM + 1.0
+    # 25 iterations search ~15 levels deep: at least the exact 8-step value.
+    assert values[2] > tiger_exact_value(0.5, 8)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize(
+    "p_left,expected",
+    [(0.5, LISTEN), (0.85, LISTEN), (0.15, LISTEN), (0.97, OPEN_RIGHT), (0.03, OPEN_LEFT)],
+)
+def test_tiger_actions_are_sensible(p_left, expected, device):
+    # Uniform belief: listen; one hear (0.85): listen again; two consistent hears (0.97): open
+    # the other door (the exact values agree: opening at 0.97 beats listening once more).
+    model = Tiger(seed=0, device=device)
+    generator = torch.Generator(device=device).manual_seed(0)
+    action, _ = plan(model, tiger_belief(p_left, device=device), num_iterations=12, num_simulations=300,
+                     generator=generator)
+    assert action.item() == expected
+
+
+def test_rocksample_value_descends_toward_the_optimum_with_more_iterations():
+    # RockSample(7, 8)'s leaf value (a greedy tour that knows the rocks) is optimistic, so the
+    # root value starts above the optimum (about 21.4, SARSOP; POMCP scores 20.7) and comes
+    # down toward it as the tree replaces the heuristic by planned information gathering.
+    from torchrl_voila.envs import make_model
+
+    model = make_model("rocksample", n=7, k=8, seed=0)
+    belief = model.initial_belief(4000).unsqueeze(0)
+    few = run(model, belief, num_iterations=5, num_simulations=1000)[1]["root_value"].item()
+    more = run(model, belief, num_iterations=60, num_simulations=1000)[1]["root_value"].item()
+    blind_east = 10 * 0.95**6
+    assert blind_east < 20.0 < more < few
+
+
+# ---------------------------------------------------------------------- small hand-made models
+class CoinChain(POMDPModel):
+    """State: step count ``t`` and a hidden coin; reward 1 per step (plus ``action_bonus`` per
+    action id); observation = the coin; the coin's side terminates at step ``terminal_step``."""
+
+    def __init__(self, num_actions=1, terminal_step=None, leaf=0.0, discount=0.9, action_bonus=0.0,
+                 declare_keys=True, key_offset=0, **kw):
+        super().__init__(**kw)
+        self.declare_keys, self.key_offset = declare_keys, key_offset
+        self.discount, self.max_episode_steps = discount, 50
+        self.terminal_step, self.leaf, self.action_bonus = terminal_step, leaf, action_bonus
+        self.state_spec = Composite(t=Categorical(1000, shape=()), coin=Categorical(2, shape=()))
+        self.action_spec = Categorical(num_actions, shape=())
+        self.observation_spec = Categorical(2, shape=())
+
+    def _initial_belief(self, n, task, generator):
+        coin = torch.arange(n) % 2  # exactly half the particles on each side
+        return TensorDict({"t": torch.zeros(n, dtype=torch.long), "coin": coin}, [n])
+
+    def _step(self, state, action, generator):
+        t, coin = state["t"] + 1, state["coin"]
+        terminated = torch.zeros_like(coin, dtype=torch.bool)
+        if self.terminal_step is not None:
+            terminated = (t == self.terminal_step) & (coin == 1)
+        reward = 1.0 + self.action_bonus * action.float()
+        return TensorDict({"state": {"t": t, "coin": coin}, "observation": coin, "reward": reward,
+                           "terminated": terminated}, [t.numel()])
+
+    def _observation_key(self, observation):
+        return observation.long() + self.key_offset
+
+    @property
+    def num_observation_keys(self):
+        # Undeclared: the planner keys children by a hash table instead of a dense one.
+        return 2 if self.declare_keys else None
+
+    def _leaf_value(self, state, depth, generator):
+        return torch.full((state.batch_size[0],), self.leaf)
+
+
+def discounted_ones(steps, gamma):
+    return sum(gamma**t for t in range(steps))
+
+
+def check_tree_invariants(tree):
+    """N(b, a) = terminal outcomes + sum_o N(b, a, o); child sums match the children; no NaN."""
+    n, m = tree.num_nodes, tree.num_edges
+    child_visits = torch.zeros(m, dtype=torch.float64).index_add_(
+        0, tree.node_parent_edge[tree.num_roots : n], tree.node_visits[tree.num_roots : n]
+    )
+    assert bool((tree.edge_visits[:m] >= child_visits).all())
+    contributions = torch.zeros(m, dtype=torch.float64).index_add_(
+        0, tree.node_parent_edge[tree.num_roots : n], tree.node_contribution[tree.num_roots : n]
+    )
+    torch.testing.assert_close(tree.edge_child_value_sum[:m], contributions, rtol=1e-9, atol=1e-6)
+    assert torch.isfinite(tree.node_value[:n]).all() and torch.isfinite(tree.edge_preference[:m]).all()
+    assert int(tree.node_num_edges[:n].sum()) == m  # every edge in exactly one block
+    return child_visits
+
+
+def test_single_action_value_is_exact():
+    # One action: V = Psi = Q (eq. 3 with |A| = 1), the discounted sum of the rewards to the leaf.
+    model = CoinChain(num_actions=1, discount=0.9)
+    action, info, tree = run(model, model.initial_belief(100).unsqueeze(0), num_iterations=6, num_simulations=50,
+                             return_tree=True)
+    assert action.item() == 0
+    depth = info["search_depth"].item()
+    assert depth == 6
+    assert tree.node_value[0].item() == pytest.approx(discounted_ones(depth, 0.9), abs=1e-9)
+    check_tree_invariants(tree)
+
+
+@pytest.mark.parametrize("single_expansion,declare_keys", [(True, True), (False, True), (True, False)])
+def test_partial_termination_at_the_last_depth(single_expansion, declare_keys):
+    # The coin's side terminates exactly at the last search level, the other side goes on to
+    # the frontier (the official VOPP code crashed there). Leaf 0: the value is exact either way.
+    depth = 4
+    model = CoinChain(num_actions=3, terminal_step=depth, leaf=0.0, discount=0.9, declare_keys=declare_keys)
+    belief = model.initial_belief(200).unsqueeze(0)
+    action, info, tree = run(model, belief, num_iterations=8, num_simulations=400, max_depth=depth,
+                             single_expansion=single_expansion, return_tree=True)
+    assert info["search_depth"].item() == depth
+    assert tree.dense_children == declare_keys
+    # Exact up to the policy's residual mass on never-tried actions (valued at the leaf, 0).
+    assert tree.node_value[0].item() == pytest.approx(discounted_ones(depth, 0.9), abs=1e-4)
+    child_visits = check_tree_invariants(tree)
+    # Terminal outcomes were counted in N(b, a) at depth - 1, and only there.
+    terminal = tree.edge_visits[: tree.num_edges] - child_visits
+    edge_depth = tree.node_depth[tree.edge_node[: tree.num_edges]]
+    assert terminal[edge_depth == depth - 1].sum() > 0 and terminal[edge_depth != depth - 1].sum() == 0
+    # A leaf value at the frontier now tells the two sides apart: with leaf L, the coin-0 half
+    # is worth gamma^depth * L more.
+    model.leaf = 10.0
+    _, info = run(model, belief, num_iterations=8, num_simulations=2000, max_depth=depth,
+                  single_expansion=single_expansion)
+    expected = discounted_ones(depth, 0.9) + 0.5 * 0.9**depth * 10.0
+    assert info["root_value"].item() == pytest.approx(expected, abs=0.25)
+
+
+def test_observation_keys_out_of_range_are_refused():
+    model = CoinChain(num_actions=2, key_offset=5)  # ids 5, 6 but num_observation_keys = 2
+    with pytest.raises(POMDPInputError, match="observation_key returned ids outside"):
+        run(model, model.initial_belief(10).unsqueeze(0), num_iterations=1, num_simulations=10)
+
+
+def test_best_action_found_among_many():
+    # 40 actions, action a pays a * 0.1 more per step: the root must pick the last one.
+    model = CoinChain(num_actions=40, action_bonus=0.1)
+    action, info = run(model, model.initial_belief(100).unsqueeze(0), num_iterations=10, num_simulations=2000)
+    assert action.item() == 39
+    assert info["root_value"].item() <= discounted_ones(50, 0.9) * (1 + 3.9) + 1e-6
+
+
+# ---------------------------------------------------------------------- robustness
+def test_deterministic_with_a_seed():
+    model = Tiger(seed=0)
+    belief = tiger_belief(0.6)
+    first = run(model, belief, seed=3, num_iterations=8, num_simulations=300, return_tree=True)
+    second = run(model, belief, seed=3, num_iterations=8, num_simulations=300, return_tree=True)
+    assert first[0].tolist() == second[0].tolist()
+    for key in DIAGNOSTIC_KEYS:
+        if key != "planning_time":
+            assert torch.equal(first[1][key], second[1][key]), key
+    n = first[2].num_nodes
+    assert torch.equal(first[2].node_value[:n], second[2].node_value[:n])
+    other = run(model, belief, seed=4, num_iterations=8, num_simulations=300)
+    assert other[1]["root_value"].item() != first[1]["root_value"].item()
+
+
+@pytest.mark.parametrize("max_nodes,max_edges", [(12, 1000), (1000, 5), (3, 2), (1, 1)])
+def test_full_tree_degrades_gracefully(max_nodes, max_edges):
+    model = Tiger(seed=0)
+    action, info, tree = run(model, tiger_belief(0.5), num_iterations=15, num_simulations=300,
+                             max_nodes=max_nodes, max_edges=max_edges, initial_nodes=1, initial_edges=1,
+                             return_tree=True)
+    assert info["tree_full"].item()
+    assert tree.num_nodes <= max_nodes and tree.num_edges <= max_edges
+    assert info["num_iterations"].item() == 15 and 0 <= action.item() < 3
+    assert math.isfinite(info["root_value"].item())
+    check_tree_invariants(tree)
+
+
+def test_empty_or_malformed_belief_raises():
+    model = Tiger(seed=0)
+    empty = TensorDict({"state": TensorDict({"tiger": torch.zeros(1, 0, dtype=torch.long)}, [1, 0])}, [1, 0])
+    with pytest.raises(ValueError, match="empty belief"):
+        plan(model, empty, num_iterations=1)
+    with pytest.raises(ValueError, match="batch dims"):
+        plan(model, tiger_belief(0.5).unsqueeze(0), num_iterations=1)
+    with pytest.raises(ValueError, match="num_simulations"):
+        VOPPConfig(num_simulations=0)
+    with pytest.raises(ValueError, match="eta"):
+        VOPPConfig(eta=0.0)
+
+
+def test_planning_restores_the_thread_count():
+    model = Tiger(seed=0)
+    torch.set_num_threads(2)
+    try:
+        run(model, tiger_belief(0.5), num_iterations=2, num_simulations=50)
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(1)
+
+
+def test_time_budget_stops_planning():
+    model = Tiger(seed=0)
+    _, info = run(model, tiger_belief(0.5), time_budget=0.05, num_simulations=200)
+    assert info["num_iterations"].item() >= 1
+    assert info["planning_time"].item() < 1.0  # the budget plus at most one level and a backup
+
+
+def test_batch_of_roots_matches_separate_roots():
+    model = Tiger(seed=0)
+    beliefs = torch.cat([tiger_belief(0.97), tiger_belief(0.03), tiger_belief(0.5)])
+    action, info = run(model, beliefs, num_iterations=20, num_simulations=800)
+    assert action.tolist() == [OPEN_RIGHT, OPEN_LEFT, LISTEN]
+    for row in range(3):
+        single_action, single = run(model, beliefs[row : row + 1], seed=row + 10, num_iterations=20, num_simulations=800)
+        assert single_action.item() == action[row].item()
+        assert abs(single["root_value"].item() - info["root_value"][row].item()) < 1.5
+    # Symmetric beliefs get symmetric values.
+    assert abs(info["root_value"][0] - info["root_value"][1]) < 2.0
+
+
+# ---------------------------------------------------------------------- as a TorchRL policy
+@pytest.mark.parametrize("device", DEVICES)
+def test_rollout_with_vopp_planner(device):
+    env = make("tiger", batch_size=[2], seed=0, device=device)
+    policy = VOPPPlanner(env.model, num_iterations=8, num_simulations=300, num_particles=500, seed=0)
+    td = env.rollout(12, policy=policy)
+    assert td.batch_size == (2, 12)
+    for key in DIAGNOSTIC_KEYS:
+        assert td[key].shape == (2, 12), key
+    assert td["action"][:, 0].tolist() == [LISTEN, LISTEN]  # uniform belief at the start
+    # Good play: the rewards beat the always-wrong -100 and someone opens a door eventually.
+    rewards = td["next", "reward"]
+    assert (rewards > -100).float().mean() > 0.8 and (rewards == 10).any()
+
+
+def test_collector_with_vopp_planner():
+    env = make("tiger", batch_size=[2], seed=1, max_episode_steps=4)
+    policy = VOPPPlanner(env.model, num_iterations=3, num_simulations=100, num_particles=200, seed=0)
+    collector = Collector(env, policy, frames_per_batch=16, total_frames=32)
+    batches = list(collector)
+    collector.shutdown()
+    assert len(batches) == 2 and all(b.batch_size == (2, 8) for b in batches)
+    assert all(((b["action"] >= 0) & (b["action"] < 3)).all() for b in batches)
+    assert (batches[0]["num_iterations"] == 3).all()
+
+
+def test_planner_defaults_and_overrides():
+    model = Tiger(seed=0)
+    policy = VOPPPlanner(model, time_budget=0.1, num_simulations=123)
+    assert policy.config.time_budget == 0.1 and policy.config.num_simulations == 123
+    assert policy.config.eta == VOPPPlanner.default_config(model).eta
+    assert set(DIAGNOSTIC_KEYS) <= set(policy.out_keys)

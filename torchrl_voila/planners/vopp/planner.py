@@ -1,0 +1,423 @@
+"""VOPP: the vectorised online POMDP planner (paper Sec. III-A) as a function and a policy.
+
+:func:`plan` is the pure planning function: a batch of B particle beliefs in, B actions and
+``[B]`` diagnostics out. :class:`VOPPPlanner` wraps it as a belief-tracking TorchRL policy
+(:class:`~torchrl_voila.modules.BeliefPolicy`) for ``env.rollout`` and collectors.
+
+One planning call builds a fresh tree with one root per belief and repeats, until the time
+budget (wall clock, CUDA-synchronised) or the iteration cap, at least once:
+
+1. draw ``num_simulations`` states per root from its particles (uniformly, with replacement);
+2. simulate them level by level to the depth ``min(floor(beta * k**alpha) + 1, max_depth)``
+   of iteration ``k`` (:func:`~torchrl_voila.planners.vopp.search.simulate`);
+3. back the preferences up from the deepest level (:func:`~torchrl_voila.planners.vopp.backup.backup_tree`).
+
+The executed action is ``argmax_a Psi(root, a)`` (an unvisited action shares the node's default
+preference; ties go to the lowest action id).
+
+Decisions (architecture.md 3.4 asks for them to be written down):
+
+* **Unvisited actions** have no edge; they share the node's preference
+  ``Psi_default(b) = h(b) + (1/eta) log(1/|A|)``, so a node that just got its value ``h`` has
+  ``V = h`` and a uniform policy. ``h`` is the mean leaf value of the simulations that
+  stopped at the node, or, for a node expanded before it had one (the roots, and every node
+  without single expansion), the eta-soft mean of its first visited ``Q`` values
+  (:mod:`~torchrl_voila.planners.vopp.backup`). In-tree actions are *sampled* from
+  ``softmax(eta Psi)`` (eq. 5): a mixture of the visited edges and a uniform draw over the
+  unvisited actions.
+* **Single expansion** (default, ``single_expansion=True``): a simulation ends at the first
+  node it creates and is valued there by ``model.leaf_value``, as in MCTS; so every node is
+  valued by the heuristic rather than by one random continuation, and the tree grows by at
+  most one node per simulation and iteration. The depth schedule still caps the depth.
+  ``single_expansion=False`` runs every simulation to the depth limit, creating a node per
+  level, as the official VOPP code does. On Tiger (leaf 0) the official scheme's values
+  collapse with depth (-32 after 20 iterations against +7.9; exact 20-step value about 12).
+* **Terminal outcomes** count in ``N(b, a)`` (and their reward in ``R_sum``) with zero future
+  value; they create no child.
+* **Backup** touches only the nodes that a simulation reached in the iteration, deepest depth
+  first (other nodes' ``Q`` did not change). ``sum_o N V`` is kept per edge and updated by
+  differences, so no backup walks an edge's children.
+* **Ids and keys** are ``int64``: edges ``node * |A| + action``, children ``edge * K + obs_key``
+  with ``K = model.num_observation_keys`` (``2**31`` when unknown; ids must lie below, else a
+  ``POMDPInputError``). With ``K <= 16`` children live in a dense ``[edges, K]`` table, else in
+  a vectorised two-choice hash table (:mod:`~torchrl_voila.planners.vopp.keys`).
+* **Continuous observations** (no ``model.observation_key``): progressive widening, switched
+  on automatically (:mod:`~torchrl_voila.planners.vopp.widening`).
+* **Empty belief** (no particle): :func:`plan` raises a ``ValueError``; ``BeliefPolicy`` never
+  produces one (the particle filter recovers from depletion).
+* **Full tree** (``max_nodes`` / ``max_edges`` reached): no node or edge is created any more,
+  the simulations that needed one stop and add a leaf value where they stand (an unfinished
+  step is not counted), iterations and backups go on; ``tree_full`` reports it. With no
+  visited root action the lowest action id is returned.
+* **Time budget**: wall clock (``torch.cuda.synchronize`` on CUDA), checked between levels;
+  the iteration in progress is cut at a level boundary (its simulations stop as at the depth
+  limit) and backed up, so a call overruns by at most one level and one backup.
+* The model is called through its flat hooks (``_step``, ``_observation_key``,
+  ``_leaf_value``, ``_observation_log_prob``): the batches are flat and trusted, and the
+  public wrappers' reshapes and checks cost as much as a small model step. Planning runs in
+  ``torch.inference_mode``.
+"""
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import math
+import time
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+
+from torchrl_voila.envs.model import POMDPModel
+from torchrl_voila.modules.belief_policy import BeliefPolicy
+from torchrl_voila.planners.vopp.backup import backup_tree
+from torchrl_voila.planners.vopp.search import simulate, take_rows
+from torchrl_voila.planners.vopp.tree import VOPPTree, edge_segments, empty_tree
+
+__all__ = ["DIAGNOSTIC_KEYS", "VOPPConfig", "VOPPPlanner", "cpu_threads", "default_config", "plan", "root_action"]
+
+#: Diagnostics written by :class:`VOPPPlanner` (each ``[B]``).
+DIAGNOSTIC_KEYS = (
+    "root_value", "num_iterations", "num_simulated_steps", "tree_size", "search_depth",
+    "planning_time", "tree_full",
+)
+
+_UNKNOWN_OBSERVATION_BASE = 2**31
+
+
+@dataclass
+class VOPPConfig:
+    """Settings of one planning call (benchmarks.md section 5 for the paper's values).
+
+    Args:
+        eta: temperature of eqs. (3)-(5).
+        num_simulations: simulations per root per iteration.
+        num_particles: particles of the tracked belief (:class:`VOPPPlanner` only).
+        time_budget: seconds of wall clock per call (None: no limit).
+        num_iterations: iteration cap (None: no cap). With neither limit, 1 s.
+        max_depth: deepest search level (None: the model's ``max_episode_steps``).
+        depth_alpha, depth_beta: iteration ``k`` searches to ``floor(beta * k**alpha) + 1``.
+        single_expansion: a simulation ends at the first node it creates, valued by
+            ``model.leaf_value`` (True, default); False: it goes on to the depth limit,
+            creating a node per level (the official VOPP code).
+        widening_k, widening_alpha: progressive widening for continuous observations (models
+            without ``observation_key``): an edge has at most ``max(1, k * N(b, a)**alpha)``
+            observation children.
+        max_nodes, max_edges: tree caps; initial_nodes, initial_edges: first allocation.
+        dtype: floating type of the tree statistics.
+        num_threads: torch intra-op threads while planning on CPU (restored afterwards; None
+            leaves them alone). VOPP's tensors are small, so extra threads only add
+            synchronisation: on the busy 2-core benchmark CPU two threads made planning 10-25x
+            slower than one.
+    """
+
+    eta: float = 2.0
+    num_simulations: int = 1000
+    num_particles: int = 20_000
+    time_budget: float | None = None
+    num_iterations: int | None = None
+    max_depth: int | None = None
+    depth_alpha: float = 1.0
+    depth_beta: float = 1.0
+    single_expansion: bool = True
+    widening_k: float = 1.0
+    widening_alpha: float = 0.5
+    max_nodes: int = 1 << 22
+    max_edges: int = 1 << 22
+    initial_nodes: int = 1 << 14
+    initial_edges: int = 1 << 14
+    dtype: torch.dtype = torch.float64
+    num_threads: int | None = 1
+
+    def __post_init__(self) -> None:
+        if not self.eta > 0:
+            raise ValueError(f"eta must be > 0, got {self.eta}")
+        for name in ("num_simulations", "num_particles", "max_nodes", "max_edges", "initial_nodes", "initial_edges"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be a positive int, got {value!r}")
+        if self.time_budget is not None and not self.time_budget > 0:
+            raise ValueError(f"time_budget must be > 0 seconds, got {self.time_budget}")
+        if self.num_threads is not None and (not isinstance(self.num_threads, int) or self.num_threads < 1):
+            raise ValueError(f"num_threads must be a positive int or None, got {self.num_threads!r}")
+        if self.num_iterations is not None and (not isinstance(self.num_iterations, int) or self.num_iterations < 1):
+            raise ValueError(f"num_iterations must be a positive int, got {self.num_iterations!r}")
+        if self.max_depth is not None and (not isinstance(self.max_depth, int) or self.max_depth < 1):
+            raise ValueError(f"max_depth must be a positive int, got {self.max_depth!r}")
+        if not self.widening_k > 0 or not 0 <= self.widening_alpha <= 1:
+            raise ValueError(f"widening_k must be > 0 and widening_alpha in [0, 1], got {self.widening_k}, "
+                             f"{self.widening_alpha}")
+        if not self.depth_alpha >= 0 or not self.depth_beta >= 0:
+            raise ValueError(f"depth_alpha and depth_beta must be >= 0, got {self.depth_alpha}, {self.depth_beta}")
+
+    def replace(self, **changes) -> "VOPPConfig":
+        """A copy with ``changes`` applied (``None`` values are ignored)."""
+        return dataclasses.replace(self, **{k: v for k, v in changes.items() if v is not None})
+
+
+# Per-problem settings (benchmarks.md section 5), keyed by model class name. CPU values are
+# chosen by measurement on a 2-core CPU; CUDA values are the paper's.
+_PROBLEM_SETTINGS = {
+    "Navigation": dict(eta=2.0, depth_alpha=1.0, depth_beta=1.0, max_depth=60),
+    "MARS": dict(eta=2.0, depth_alpha=0.5, depth_beta=1.0, max_depth=90),
+}
+_DEVICE_SETTINGS = {
+    # 2-core CPU (benchmarks.md targets): Navigation at 0.1 s/step scored 12.9 with 1,000
+    # simulations per iteration against 9.9 (500) and 4.2 (2,000, 4 episodes each); MARS(20, 20)
+    # at 1 s/step 39 (1,000), 49 (2,000, 4 episodes), 56 (4,000, 2 episodes).
+    "cpu": {"default": dict(num_simulations=1000, num_particles=20_000), "MARS": dict(num_simulations=2000)},
+    "cuda": {
+        "default": dict(num_simulations=30_000, num_particles=100_000),
+        "Navigation": dict(num_simulations=50_000, num_particles=300_000),
+        "MARS": dict(num_simulations=60_000, num_particles=500_000),
+    },
+}
+
+
+def default_config(model: POMDPModel, device=None) -> VOPPConfig:
+    """Good settings for ``model`` on ``device`` (paper settings on CUDA, measured ones on CPU).
+
+    Examples:
+        >>> from torchrl_voila.envs.problems import Tiger
+        >>> default_config(Tiger()).eta
+        2.0
+    """
+    device = torch.device(device) if device is not None else model.device
+    per_device = _DEVICE_SETTINGS["cuda" if device.type == "cuda" else "cpu"]
+    settings = dict(per_device["default"])
+    settings.update(_PROBLEM_SETTINGS.get(model.name, {}))
+    settings.update(per_device.get(model.name, {}))
+    return VOPPConfig(**settings)
+
+
+# ---------------------------------------------------------------------- root action
+def root_action(tree: VOPPTree) -> tuple[torch.Tensor, torch.Tensor]:
+    """``argmax_a Psi(root, a)`` per root and that preference (ties: lowest action id)."""
+    num_roots, num_actions = tree.num_roots, tree.num_actions
+    roots = torch.arange(num_roots, device=tree.node_value.device)
+    degree, segment_start, owner, edges = edge_segments(tree, roots)
+    preference = tree.edge_preference[edges]
+    best = torch.full((num_roots,), -math.inf, dtype=preference.dtype, device=roots.device)
+    best = best.scatter_reduce_(0, owner, preference, "amax", include_self=True)
+    position = torch.arange(edges.numel(), device=roots.device)
+    first = torch.full((num_roots,), edges.numel(), dtype=torch.long, device=roots.device)
+    first = first.scatter_reduce_(0, owner, torch.where(preference == best[owner], position, edges.numel()),
+                                  "amin", include_self=True)
+    safe_first = first.clamp(max=max(edges.numel() - 1, 0))
+    best_action = tree.edge_action[edges[safe_first]] if edges.numel() else torch.zeros_like(roots)
+    # The lowest action without an edge: #{i : v_i - i <= 0} over the sorted block.
+    local = position - segment_start[owner]
+    gap_key = owner * num_actions + (tree.edge_action[edges] - local)
+    first_unvisited = torch.searchsorted(gap_key, roots * num_actions, right=True) - segment_start
+    default = tree.node_default_preference[roots]
+    take_unvisited = (degree < num_actions) & ((default > best) | ((default == best) & (first_unvisited < best_action)))
+    action = torch.where(take_unvisited, first_unvisited, best_action)
+    return action, torch.where(take_unvisited, default, best)
+
+
+# ---------------------------------------------------------------------- planning
+@contextlib.contextmanager
+def cpu_threads(num_threads: int | None):
+    """Run the block with ``num_threads`` torch intra-op threads (None: unchanged)."""
+    previous = torch.get_num_threads()
+    if num_threads is not None and num_threads != previous:
+        torch.set_num_threads(num_threads)
+    try:
+        yield
+    finally:
+        if torch.get_num_threads() != previous:
+            torch.set_num_threads(previous)
+
+
+def _synchronizer(device: torch.device):
+    if device.type == "cuda":
+        return lambda: torch.cuda.synchronize(device)
+    return None
+
+
+def plan(
+    model: POMDPModel,
+    belief: TensorDictBase,
+    config: VOPPConfig | None = None,
+    *,
+    generator: torch.Generator | None = None,
+    return_tree: bool = False,
+    **overrides,
+):
+    """Plan one action for each belief of the batch with one VOPP tree per belief.
+
+    Args:
+        model: the POMDP model (on the belief's device).
+        belief: particles, a TensorDict ``[B, P]`` (or ``[P]``) with key ``"state"``.
+        config: settings (default :func:`default_config`); keyword ``overrides`` replace fields.
+        generator: randomness (default: the model's generator).
+        return_tree: also return the :class:`~torchrl_voila.planners.vopp.tree.VOPPTree`.
+
+    Returns:
+        ``(action int64[B], diagnostics)`` with ``[B]`` tensors: ``root_value`` (``V(root)``),
+        ``num_iterations``, ``num_simulated_steps``, ``tree_size`` (nodes), ``search_depth``
+        (deepest node), ``planning_time`` (seconds), ``tree_full``; then the tree if asked.
+
+    Examples:
+        >>> from torchrl_voila.envs.problems import Tiger
+        >>> model = Tiger(seed=0)
+        >>> belief = model.initial_belief(1000).unsqueeze(0)
+        >>> action, info = plan(model, belief, num_iterations=5, num_simulations=200)
+        >>> action.tolist(), info["num_iterations"].tolist()
+        ([0], [5])
+    """
+    device = belief.device if belief.device is not None else model.device
+    config = (config if config is not None else default_config(model, device)).replace(**overrides)
+    with torch.inference_mode(), cpu_threads(config.num_threads if device.type == "cpu" else None):
+        action, info, tree = _plan(model, belief, config, generator)
+    # Plain tensors out: inference tensors refuse in-place use outside inference mode.
+    action, info = action.clone(), {key: value.clone() for key, value in info.items()}
+    return (action, info, tree.clone()) if return_tree else (action, info)
+
+
+def _plan(model, belief, config, generator):
+    if belief.batch_dims == 1:
+        belief = belief.unsqueeze(0)
+    if belief.batch_dims != 2:
+        raise ValueError(f"belief must have batch dims [B, P] or [P], got {tuple(belief.batch_size)}")
+    num_roots, num_particles = belief.batch_size
+    if num_roots == 0:
+        raise ValueError("belief has no batch row (B = 0): nothing to plan for")
+    if num_particles == 0:
+        raise ValueError("empty belief: every batch row has 0 particles; cannot sample root states")
+    if "state" not in belief.keys():
+        raise KeyError(f"belief needs the key 'state', got {list(belief.keys())}")
+    device = belief.device if belief.device is not None else model.device
+    generator = model.generator if generator is None else generator
+    synchronize = _synchronizer(device)
+    time_budget, num_iterations = config.time_budget, config.num_iterations
+    if time_budget is None and num_iterations is None:
+        time_budget = 1.0
+    max_depth = config.max_depth if config.max_depth is not None else max(int(model.max_episode_steps), 1)
+    widening = not model.has_discrete_observations
+    base = model.num_observation_keys if not widening else None
+    base = int(base) if base is not None else _UNKNOWN_OBSERVATION_BASE
+
+    if synchronize is not None:
+        synchronize()
+    start = time.perf_counter()
+    deadline = start + time_budget if time_budget is not None else None
+    tree = empty_tree(
+        num_roots, model.num_actions, observation_base=base, eta=config.eta,
+        initial_nodes=config.initial_nodes, initial_edges=config.initial_edges,
+        max_nodes=config.max_nodes, max_edges=config.max_edges, device=device, dtype=config.dtype,
+        observation_shape=tuple(model.observation_spec.shape) if widening else None,
+        observation_dtype=model.observation_spec.dtype if widening else torch.float32,
+    )
+    num_sims = config.num_simulations
+    sim_root = torch.arange(num_roots, device=device).repeat_interleave(num_sims)
+    # Flat particle ids row * P + particle: one index_select per state leaf per iteration.
+    row_offset = (torch.arange(num_roots, device=device) * num_particles).unsqueeze(1)
+    particles_flat = belief.get("state").reshape(num_roots * num_particles)
+    num_steps = torch.zeros(num_roots, dtype=torch.long, device=device)
+    iteration = 0
+    while True:
+        depth = min(int(config.depth_beta * iteration**config.depth_alpha) + 1, max_depth)
+        particles = torch.randint(num_particles, (num_roots, num_sims), device=device, generator=generator)
+        state = take_rows(particles_flat, (particles + row_offset).reshape(-1))
+        record = simulate(tree, model, state, sim_root, depth, eta=config.eta, generator=generator,
+                          single_expansion=config.single_expansion, widening_k=config.widening_k,
+                          widening_alpha=config.widening_alpha, deadline=deadline, synchronize=synchronize)
+        backup_tree(tree, record.touched, eta=config.eta, discount=float(model.discount))
+        num_steps += record.num_steps
+        iteration += 1
+        if num_iterations is not None and iteration >= num_iterations:
+            break
+        if deadline is not None:
+            if synchronize is not None:
+                synchronize()
+            if time.perf_counter() >= deadline:
+                break
+    action, _ = root_action(tree)
+    num_nodes = tree.num_nodes
+    node_root = tree.node_root[:num_nodes]
+    tree_size = torch.bincount(node_root, minlength=num_roots)
+    search_depth = torch.zeros(num_roots, dtype=torch.long, device=device).scatter_reduce_(
+        0, node_root, tree.node_depth[:num_nodes], "amax", include_self=True
+    )
+    if synchronize is not None:
+        synchronize()
+    elapsed = time.perf_counter() - start
+    full = torch.full((num_roots,), tree.is_full, dtype=torch.bool, device=device)
+    info = {
+        "root_value": tree.node_value[:num_roots].float(),
+        "num_iterations": torch.full((num_roots,), iteration, dtype=torch.long, device=device),
+        "num_simulated_steps": num_steps,
+        "tree_size": tree_size,
+        "search_depth": search_depth,
+        "planning_time": torch.full((num_roots,), elapsed, dtype=torch.float32, device=device),
+        "tree_full": full,
+    }
+    return action, info, tree
+
+
+# ---------------------------------------------------------------------- policy
+class VOPPPlanner(BeliefPolicy):
+    """VOPP as a belief-tracking TorchRL policy: filter the belief, then :func:`plan`.
+
+    Args:
+        model: the POMDP model (moved to ``device``).
+        eta, num_simulations, num_particles, time_budget, num_iterations, max_depth,
+            depth_alpha, depth_beta: override :func:`default_config` (see :class:`VOPPConfig`).
+        config: a full :class:`VOPPConfig` instead of the defaults.
+        device: where the belief and the tree live (default: the model's device).
+        seed: seed of the policy's generator (belief filter and planning).
+        generator: use this generator instead of a seeded one.
+        **kwargs: passed to :class:`~torchrl_voila.modules.BeliefPolicy` (keys, filter).
+
+    Examples:
+        >>> from torchrl_voila.envs import make
+        >>> env = make("tiger", batch_size=[2], seed=0)
+        >>> policy = VOPPPlanner(env.model, num_iterations=3, num_simulations=100, num_particles=500)
+        >>> td = env.rollout(3, policy=policy)
+        >>> td["action"].shape, td["root_value"].shape
+        (torch.Size([2, 3]), torch.Size([2, 3]))
+    """
+
+    def __init__(
+        self,
+        model: POMDPModel,
+        *,
+        eta: float | None = None,
+        num_simulations: int | None = None,
+        num_particles: int | None = None,
+        time_budget: float | None = None,
+        num_iterations: int | None = None,
+        max_depth: int | None = None,
+        depth_alpha: float | None = None,
+        depth_beta: float | None = None,
+        config: VOPPConfig | None = None,
+        device=None,
+        seed: int | None = 0,
+        generator: torch.Generator | None = None,
+        **kwargs,
+    ) -> None:
+        config = config if config is not None else default_config(model, device)
+        config = config.replace(
+            eta=eta, num_simulations=num_simulations, num_particles=num_particles, time_budget=time_budget,
+            num_iterations=num_iterations, max_depth=max_depth, depth_alpha=depth_alpha, depth_beta=depth_beta,
+        )
+        super().__init__(model, config.num_particles, seed=seed, device=device,
+                         diagnostic_keys=DIAGNOSTIC_KEYS, **kwargs)
+        if generator is not None:
+            self.generator = generator
+        self.config = config
+
+    @classmethod
+    def default_config(cls, model: POMDPModel, device=None) -> VOPPConfig:
+        """The settings used when none are given (see :func:`default_config`)."""
+        return default_config(model, device)
+
+    def forward(self, tensordict):
+        # The belief update as well as the search run on small tensors: same thread policy.
+        on_cpu = self.device.type == "cpu"
+        with cpu_threads(self.config.num_threads if on_cpu else None):
+            return super().forward(tensordict)
+
+    def act(self, belief, tensordict):
+        return plan(self.model, belief, self.config, generator=self.generator)
