@@ -398,16 +398,17 @@ def reference_rock_then_exit(state, n, gamma):
 
 
 @pytest.mark.parametrize("n, m", [(6, 4), (20, 20)])
-def test_default_exit_aware_leaf_value_matches_scalar_reference(n, m):
-    model = MARS(n, m, seed=0)
-    assert model.heuristic == "rock_then_exit"
+def test_exit_aware_leaf_value_matches_scalar_reference(n, m):
+    model = MARS(n, m, seed=0, heuristic="rock_then_exit")
+    assert MARS(n, m).heuristic == "vopp"
     state = random_states(model, 1500, torch.Generator().manual_seed(n + 1))
     value = model.leaf_value(state)
     expected = torch.tensor([reference_rock_then_exit(state[i], n, model.discount) for i in range(1500)])
     assert torch.allclose(value, expected.float(), atol=1e-4)
 
 
-def test_exit_aware_leaf_value_hand_cases(model):
+def test_exit_aware_leaf_value_hand_cases():
+    model = MARS(5, 3, seed=0, heuristic="rock_then_exit")
     g = GAMMA
     # agent 0 on good rock 0 at (2, 2): sample now (+10), then 3 columns and EAST: 10 g^3 more
     # (better than exiting now, 10 g^2); agent 1 exited.

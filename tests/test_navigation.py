@@ -69,9 +69,9 @@ def reference_distances(grid):
     return torch.tensor(distance, dtype=torch.uint8)
 
 
-def reference_value(d, gamma=GAMMA):
+def reference_value(d, gamma=GAMMA, unreachable=-0.1 / (1 - GAMMA)):
     if d == UNREACHABLE:
-        return -100.0
+        return unreachable
     return -0.1 * (1 - gamma**d) / (1 - gamma) + 20 * gamma**d
 
 
@@ -373,7 +373,12 @@ def test_leaf_value_is_the_bfs_heuristic():
         seen_unreachable |= d == UNREACHABLE and not grids[i, rows[i], cols[i]]
         seen_obstacle |= bool(grids[i, rows[i], cols[i]])
         assert values[i].item() == pytest.approx(reference_value(d), rel=1e-5, abs=1e-5)
-    assert seen_unreachable and seen_obstacle  # both -100 cases occurred
+    assert seen_unreachable and seen_obstacle  # both unreachable cases occurred
+    # VOPP's own constant on request.
+    vopp = Navigation(unreachable_value="vopp").leaf_value(model.make_state(rows, cols, grids))
+    for i in range(120):
+        d = int(reference_distances(grids[i])[rows[i], cols[i]])
+        assert vopp[i].item() == pytest.approx(reference_value(d, unreachable=-100.0), rel=1e-5, abs=1e-5)
     at_goal = model.leaf_value(model.make_state(*GOAL, empty_grid()).unsqueeze(0))
     assert at_goal.item() == pytest.approx(20.0)
     # Open map, one step from the goal.

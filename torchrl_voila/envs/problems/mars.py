@@ -55,8 +55,10 @@ HALF_EFFICIENCY_DISTANCE = 20.0
 HEURISTIC_ROCK_VALUE = 12.0
 HEURISTIC_SENSE_PENALTY = 1.0
 HEURISTIC_SENSE_HINGE = 2
-#: Leaf heuristics: the default exit-aware one, and VOPP's (benchmarks.md) for fidelity.
-HEURISTICS = ("rock_then_exit", "vopp")
+#: Leaf heuristics: VOPP's (benchmarks.md; the default) and an exit-aware variant. On
+#: MARS(20, 20) at 1 s/step (2,000 simulations, a handful of episodes) VOPP's scored 48.6
+#: against 40.9: the variant is kept as an option, not the default.
+HEURISTICS = ("vopp", "rock_then_exit")
 
 
 def default_episode_steps(n: int) -> int:
@@ -115,7 +117,7 @@ class MARS(POMDPModel):
         discount: float = 0.983,
         max_episode_steps: int | None = None,
         *,
-        heuristic: str = "rock_then_exit",
+        heuristic: str = "vopp",
         device="cpu",
         seed: int | None = 0,
     ) -> None:
@@ -361,7 +363,7 @@ class MARS(POMDPModel):
         return self._vopp_heuristic_value(state)
 
     def _rock_then_exit_value(self, state):
-        """Exit-aware greedy heuristic (the default; ``depth`` is unused).
+        """Exit-aware greedy heuristic (``heuristic="rock_then_exit"``; ``depth`` is unused).
 
         VOPP's heuristic values exiting only once no good rock is left, so a short search
         never sees the +10 exits behind a 20-column walk: on a CPU budget the rovers wander.
@@ -398,7 +400,7 @@ class MARS(POMDPModel):
         return HEURISTIC_SENSE_PENALTY * (over[:, 0] + over[:, 1])
 
     def _vopp_heuristic_value(self, state):
-        """VOPP's ``_greedy_heuristic_simple`` (benchmarks.md section 2; ``heuristic="vopp"``).
+        """VOPP's ``_greedy_heuristic_simple`` (benchmarks.md section 2; the default).
 
         Per agent on the map: ``12 * gamma^d`` to its nearest good rock (Manhattan d;
         ``max(12 gamma, 10)`` at d = 0; 12 in total when both stand on the same good rock),

@@ -65,6 +65,7 @@ STAY = 8
 UNREACHABLE = 255
 
 STEP_REWARD, STAY_REWARD, BLOCKED_REWARD, GOAL_REWARD = -0.1, -0.2, -1.0, 20.0
+#: VOPP's leaf value for a state whose goal is unreachable (``unreachable_value="vopp"``).
 UNREACHABLE_VALUE = -100.0
 # Byte i of a 4-byte word (bit 8i) -> bit 31 - i: sum of 2**(31 - 9i), i = 0..3.
 _NIBBLE_GATHER = (1 << 31) | (1 << 22) | (1 << 13) | (1 << 4)
@@ -248,6 +249,7 @@ class Navigation(POMDPModel):
         max_episode_steps: int = 60,
         *,
         rejuvenation_flip_prob: float = 0.001,
+        unreachable_value: float | str = "step_cost",
         device="cpu",
         seed: int | None = 0,
     ) -> None:
@@ -293,6 +295,12 @@ class Navigation(POMDPModel):
         self.task_spec = Composite(
             known_obstacles=Binary(shape=(SIZE, SIZE), dtype=torch.bool, device=dev), device=dev
         )
+        if unreachable_value == "step_cost":
+            unreachable_value = STEP_REWARD / (1.0 - self.discount) if self.discount < 1.0 else STEP_REWARD * self.max_episode_steps
+        elif unreachable_value == "vopp":
+            unreachable_value = UNREACHABLE_VALUE
+        #: Leaf value of a state whose goal is unreachable (see :meth:`_build_tables`).
+        self.unreachable_value = float(unreachable_value)
         self._build_tables()
 
     # ------------------------------------------------------------------ lookup tables
@@ -364,7 +372,12 @@ class Navigation(POMDPModel):
         g = self.discount
         step_costs = STEP_REWARD * ((1.0 - g**d) / (1.0 - g) if g < 1.0 else d)
         value = step_costs + GOAL_REWARD * g**d
-        value[UNREACHABLE] = UNREACHABLE_VALUE
+        # Unreachable goal: by default the true value of such a state, the step cost paid
+        # forever, -0.1 / (1 - g) = -5.9. VOPP's -100 ("vopp") is an outlier 110 below the
+        # typical leaf; with ~3 % of initial particles unreachable it makes the leaf std ~20
+        # and swamps the differences between actions unless every action gets thousands of
+        # simulations (a GPU's 50K per iteration do; a CPU's 1K do not).
+        value[UNREACHABLE] = self.unreachable_value
         self._distance_value = value.float().to(dev)
 
     # ------------------------------------------------------------------ conversions

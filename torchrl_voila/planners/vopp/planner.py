@@ -51,7 +51,8 @@ Decisions (architecture.md 3.4 asks for them to be written down):
   visited root action the lowest action id is returned.
 * **Time budget**: wall clock (``torch.cuda.synchronize`` on CUDA), checked between levels;
   the iteration in progress is cut at a level boundary (its simulations stop as at the depth
-  limit) and backed up, so a call overruns by at most one level and one backup.
+  limit) early enough for its backup (the last backup's duration is kept in reserve), so a
+  call overruns by about one level at most.
 * The model is called through its flat hooks (``_step``, ``_observation_key``,
   ``_leaf_value``, ``_observation_log_prob``): the batches are flat and trusted, and the
   public wrappers' reshapes and checks cost as much as a small model step. Planning runs in
@@ -162,9 +163,9 @@ _PROBLEM_SETTINGS = {
     "MARS": dict(eta=2.0, depth_alpha=0.5, depth_beta=1.0, max_depth=90),
 }
 _DEVICE_SETTINGS = {
-    # 2-core CPU (benchmarks.md targets): Navigation at 0.1 s/step scored 12.9 with 1,000
-    # simulations per iteration against 9.9 (500) and 4.2 (2,000, 4 episodes each); MARS(20, 20)
-    # at 1 s/step 39 (1,000), 49 (2,000, 4 episodes), 56 (4,000, 2 episodes).
+    # 2-core CPU, measured with few episodes (noisy): Navigation at 0.1 s/step scored 12.9
+    # with 1,000 simulations per iteration against 9.9 (500) and 4.2 (2,000), 4 episodes each;
+    # MARS(20, 20) at 1 s/step 39 (1,000, 2 episodes), 49 (2,000, 5), 34 (3,000, 3), 56 (4,000, 2).
     "cpu": {"default": dict(num_simulations=1000, num_particles=20_000), "MARS": dict(num_simulations=2000)},
     "cuda": {
         "default": dict(num_simulations=30_000, num_particles=100_000),
@@ -316,14 +317,20 @@ def _plan(model, belief, config, generator):
     particles_flat = belief.get("state").reshape(num_roots * num_particles)
     num_steps = torch.zeros(num_roots, dtype=torch.long, device=device)
     iteration = 0
+    backup_seconds = 0.0  # the last backup's duration: the search stops early enough for one
     while True:
         depth = min(int(config.depth_beta * iteration**config.depth_alpha) + 1, max_depth)
         particles = torch.randint(num_particles, (num_roots, num_sims), device=device, generator=generator)
         state = take_rows(particles_flat, (particles + row_offset).reshape(-1))
+        search_deadline = deadline - backup_seconds if deadline is not None else None
         record = simulate(tree, model, state, sim_root, depth, eta=config.eta, generator=generator,
                           single_expansion=config.single_expansion, widening_k=config.widening_k,
-                          widening_alpha=config.widening_alpha, deadline=deadline, synchronize=synchronize)
+                          widening_alpha=config.widening_alpha, deadline=search_deadline, synchronize=synchronize)
+        backup_start = time.perf_counter()
         backup_tree(tree, record.touched, eta=config.eta, discount=float(model.discount))
+        if synchronize is not None:
+            synchronize()
+        backup_seconds = time.perf_counter() - backup_start
         num_steps += record.num_steps
         iteration += 1
         if num_iterations is not None and iteration >= num_iterations:
