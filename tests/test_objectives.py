@@ -81,13 +81,7 @@ def mean_of(values, sl):
     return sum(chunk) / len(chunk)
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_cpu_thread():
-    """These nets are tiny: a second thread only adds contention on a shared CPU."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 
 @pytest.fixture(scope="module")

@@ -26,13 +26,7 @@ from torchrl_voila.planners.vopp.tree import (
 
 SETTINGS = dict(max_examples=60, deadline=None)
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """VOPP's tensors are small: one intra-op thread avoids oversubscription on a busy CPU."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 
 # ---------------------------------------------------------------------- key table

@@ -19,13 +19,7 @@ from torchrl_voila.planners.vopp import DIAGNOSTIC_KEYS
 TIGER_OPTIMUM = 19.37  # V*(uniform), infinite horizon (benchmarks.md 4a)
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """VOPP's tensors are small: one intra-op thread avoids oversubscription on a busy CPU."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 
 def tiger_belief(p_left: float, num_particles: int = 2000, device="cpu") -> TensorDict:

@@ -12,13 +12,7 @@ from torchrl_voila.planners import plan
 from torchrl_voila.planners.vopp.tree import add_edges, empty_tree, reserve_edges
 from torchrl_voila.planners.vopp.widening import resample_within_children, widen_children
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """VOPP's tensors are small: one intra-op thread avoids oversubscription on a busy CPU."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 
 class GaussianTiger(POMDPModel):
