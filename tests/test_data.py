@@ -230,3 +230,13 @@ def test_flatten_transitions_builds_learning_tuples(tmp_path):
     assert flat["observation"].shape == (128, 4) and flat["action"].dtype == torch.int64
     assert torch.equal(flat["next_state"], data["next", "state", "position"])
     assert torch.equal(flat["observation"], data["next", "observation"])
+
+
+def test_codec_encodes_an_empty_batch():
+    """VOPP's widening may hand the learned likelihood zero simulations in a level."""
+    from torchrl_voila.data import SpecCodec
+    from torchrl_voila.envs import make_model
+
+    model = make_model("floor_positioning")
+    assert SpecCodec(model.observation_spec).encode(torch.zeros(0, 4)).shape == (0, 4)
+    assert SpecCodec(model.state_spec).encode(model.initial_belief(3)["state"][:0]).shape == (0, 2)

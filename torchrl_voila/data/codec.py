@@ -85,7 +85,8 @@ class SpecCodec:
                     f"SpecCodec.encode: leaf {key!r} has shape {tuple(tensor.shape)}, expected "
                     f"[*batch, {', '.join(map(str, leaf.shape))}]"
                 )
-            parts.append(tensor.reshape(*batch, -1).float())
+            # Explicit size, not -1: an empty batch (0 simulations) must encode too.
+            parts.append(tensor.reshape(*batch, math.prod(leaf.shape)).float())
         return torch.cat(parts, dim=-1) if len(parts) > 1 else parts[0]
 
     def decode(self, vector: torch.Tensor, *, project: bool = True) -> TensorDict | torch.Tensor:
