@@ -14,7 +14,7 @@ __all__ = ["configure", "run"]
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--problem", default="navigation", help="registered problem name (default: navigation)")
     parser.add_argument("--planner", default="vopp", choices=["vopp", "pomcp", "random"])
-    parser.add_argument("--budget", type=float, default=0.05, help="planning time per step in seconds")
+    parser.add_argument("--budget", type=float, default=0.1, help="planning time per step in seconds (default 0.1, the Table I budget of the CPU target)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--device", default="cpu")
 
