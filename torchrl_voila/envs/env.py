@@ -125,9 +125,11 @@ class POMDPEnv(EnvBase):
             out["task"] = self._task.clone()
         if self.expose_state:
             out["state"] = self._state.clone()
-        zeros = torch.zeros(*batch, 1, dtype=torch.bool, device=device)
-        terminated = zeros if terminated is None else terminated
-        truncated = zeros if truncated is None else truncated
+        # Distinct tensors per flag: an in-place write to one must not change the other.
+        if terminated is None:
+            terminated = torch.zeros(*batch, 1, dtype=torch.bool, device=device)
+        if truncated is None:
+            truncated = torch.zeros(*batch, 1, dtype=torch.bool, device=device)
         out.update(terminated=terminated, truncated=truncated, done=terminated | truncated)
         if reward is not None:
             out["reward"] = reward
