@@ -165,8 +165,9 @@ _PROBLEM_SETTINGS = {
 _DEVICE_SETTINGS = {
     # 2-core CPU, measured with few episodes (noisy): Navigation at 0.1 s/step scored 12.9
     # with 1,000 simulations per iteration against 9.9 (500) and 4.2 (2,000), 4 episodes each;
-    # MARS(20, 20) at 1 s/step 39 (1,000, 2 episodes), 49 (2,000, 5), 34 (3,000, 3), 56 (4,000, 2).
-    "cpu": {"default": dict(num_simulations=1000, num_particles=20_000), "MARS": dict(num_simulations=2000)},
+    # MARS(20, 20) at 1 s/step 39 (1,000, 2 episodes), 49 (2,000, 5), 34 (3,000, 3), 56 (4,000, 2);
+    # seeds 0-3 with 2 workers: 43.6 +- 6.8 (2,000) against 47.8 +- 11.1 (4,000).
+    "cpu": {"default": dict(num_simulations=1000, num_particles=20_000), "MARS": dict(num_simulations=4000)},
     "cuda": {
         "default": dict(num_simulations=30_000, num_particles=100_000),
         "Navigation": dict(num_simulations=50_000, num_particles=300_000),
