@@ -317,3 +317,53 @@ def test_bad_constructor_arguments():
         FloorPositioning(stubs=[(0.4, 0.3, 0.1)])
     with pytest.raises(ValueError, match="discount"):
         FloorPositioning(discount=1.5)
+
+
+def test_rejuvenation_jitters_without_crossing_walls_floors_or_goals():
+    model = FloorPositioning(seed=0, rejuvenation_noise=0.01)
+    # A free point, points 2 mm from the middle wall (both sides), beside a bottom stub,
+    # beside the world's edge and just outside the correct goal disc.
+    anchors = torch.tensor([[1.0, 0.25], [1.0, 0.498], [1.0, 0.502], [0.398, 0.05], [1.0, 0.002], [1.899, 0.25]])
+    per = 2000
+    position = anchors.repeat_interleave(per, 0).reshape(len(anchors), per, 2)
+    belief = TensorDict({"state": TensorDict({"position": position.clone()}, [len(anchors), per])}, [len(anchors), per])
+    action = torch.zeros(len(anchors), dtype=torch.long)
+    out = model.rejuvenate(belief, action, torch.zeros(len(anchors), 4), generator=torch.Generator().manual_seed(0))
+    moved = out["state", "position"]
+    assert torch.equal(belief["state", "position"], position)  # the input is not modified
+    assert torch.equal(model.floor_index(moved), model.floor_index(position))
+    assert bool(((moved >= 0) & (moved <= torch.tensor([2.0, 1.0]))).all())
+    in_correct, in_wrong = model._goal_membership(moved.reshape(-1, 2))
+    assert not bool((in_correct | in_wrong).any())
+    stub_row = moved[3]
+    assert bool((stub_row[:, 0] < 0.4).all())  # never through the stub at x = 0.4
+    free = moved[0] - anchors[0]
+    assert abs(float(free.std()) - 0.01) < 0.001 and float(free.mean().abs().max()) < 0.001
+    assert float((moved[1] != position[1]).any(-1).float().mean()) > 0.3  # near a wall some moves stay allowed
+    off = FloorPositioning(rejuvenation_noise=0.0).rejuvenate(belief, action, torch.zeros(len(anchors), 4))
+    assert torch.equal(off["state", "position"], position)
+    with pytest.raises(ValueError, match="rejuvenation_noise"):
+        FloorPositioning(rejuvenation_noise=-0.1)
+
+
+@pytest.mark.parametrize("noise", [0.0, 0.01])
+def test_rejuvenation_lets_a_collapsed_belief_find_the_robot(noise):
+    # Deterministic dynamics: a belief collapsed 3 cm from the robot never moves without
+    # jitter (every particle is equally wrong); with it, the sharp readings pull it in.
+    model = FloorPositioning(seed=0, rejuvenation_noise=noise)
+    gen = torch.Generator().manual_seed(1)
+    truth = states([[1.0, 0.25]])
+    belief = TensorDict({"state": states([[1.03, 0.25]] * 2000).unsqueeze(0)}, [1, 2000])
+    pf = ParticleFilter(model)
+    stay = torch.tensor([STAY])
+    bias = []
+    for _ in range(15):
+        observation = model.step(TensorDict({"state": truth, "action": stay}, [1]), generator=gen)["next", "observation"]
+        belief, _ = pf.update(belief, stay, observation, generator=gen)
+        bias.append(float((belief["state", "position"][0].mean(0) - truth["position"][0]).norm()))
+    recent = sum(bias[-10:]) / 10
+    if noise == 0.0:
+        assert all(abs(b - 0.03) < 1e-5 for b in bias)
+    else:
+        # The belief's mean sits within the reading noise of the robot (vs 3 cm stuck).
+        assert recent < 0.01, bias
