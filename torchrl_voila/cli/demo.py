@@ -1,7 +1,11 @@
-"""``voila demo``: one short episode with the best planner, printing its return.
+"""``voila demo``: a few short episodes with the best planner, printing their returns.
 
 The README's first command ends with it, so it must finish in well under a minute on a laptop
-CPU and print something a person can read.
+CPU and print something a person can read. By default the planner runs a fixed number of
+search iterations per step, so the episode (and its printed line) is the same on every
+machine and under any load; ``--budget`` plans on the wall clock instead, as ``voila bench``
+does.
+Episode ``i`` is seeded ``seed + i``, as in ``voila bench``.
 """
 from __future__ import annotations
 
@@ -10,12 +14,21 @@ import time
 
 __all__ = ["configure", "run"]
 
+DEFAULT_ITERATIONS = 10
+
 
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--problem", default="navigation", help="registered problem name (default: navigation)")
     parser.add_argument("--planner", default="vopp", choices=["vopp", "pomcp", "random"])
-    parser.add_argument("--budget", type=float, default=0.1, help="planning time per step in seconds (default 0.1, the Table I budget of the CPU target)")
-    parser.add_argument("--seed", type=int, default=0)
+    limit = parser.add_mutually_exclusive_group()
+    limit.add_argument(
+        "--num-iterations", type=int, default=None,
+        help=f"search iterations per step (default {DEFAULT_ITERATIONS}: about 0.1 s per Navigation step "
+             "on one CPU thread, and the same episode on every machine; VOPP only)",
+    )
+    limit.add_argument("--budget", type=float, default=None, help="plan on the wall clock: seconds per step")
+    parser.add_argument("--episodes", type=int, default=3, help="episodes (default 3)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the first episode")
     parser.add_argument("--device", default="cpu")
 
 
@@ -23,14 +36,32 @@ def run(args: argparse.Namespace) -> int:
     from torchrl_voila.trainers.evaluation import build_planner, run_episode
     from torchrl_voila.envs import make
 
+    if args.budget is None and args.planner != "vopp" and args.num_iterations is not None:
+        raise SystemExit(f"voila demo: --num-iterations is VOPP's; give {args.planner} a --budget")
+    if args.budget is not None:
+        limit, describe = {"time_budget": args.budget}, f"{args.budget:g} s/step"
+    elif args.planner == "vopp":
+        iterations = DEFAULT_ITERATIONS if args.num_iterations is None else args.num_iterations
+        if iterations < 1:
+            raise SystemExit(f"voila demo: --num-iterations must be >= 1, got {iterations}")
+        limit, describe = {"num_iterations": iterations}, f"{iterations} iterations/step"
+    else:
+        limit, describe = {"time_budget": 0.1}, "0.1 s/step"
+    if args.episodes < 1:
+        raise SystemExit(f"voila demo: --episodes must be >= 1, got {args.episodes}")
     env = make(args.problem, seed=args.seed, device=args.device)
-    policy = build_planner(args.planner, env.model, time_budget=args.budget, seed=args.seed)
-    start = time.perf_counter()
-    result = run_episode(env, policy, seed=args.seed)
-    elapsed = time.perf_counter() - start
-    print(
-        f"{args.problem} with {args.planner} ({args.budget:g} s/step): discounted return "
-        f"{result.discounted_return:.2f} in {result.num_steps} steps, "
-        f"{'success' if result.success else 'no success'} ({elapsed:.1f} s)"
-    )
+    policy = build_planner(args.planner, env.model, seed=args.seed, **limit)
+    print(f"{args.problem} with {args.planner} ({describe}):")
+    returns, successes = [], 0
+    for seed in range(args.seed, args.seed + args.episodes):
+        start = time.perf_counter()
+        result = run_episode(env, policy, seed=seed)
+        returns.append(result.discounted_return)
+        successes += int(result.success)
+        print(
+            f"  episode seed {seed}: discounted return {result.discounted_return:.2f} in "
+            f"{result.num_steps} steps, {'success' if result.success else 'no success'} "
+            f"({time.perf_counter() - start:.1f} s)"
+        )
+    print(f"mean discounted return {sum(returns) / len(returns):.2f}, {successes}/{len(returns)} successes")
     return 0

@@ -1,0 +1,47 @@
+"""``voila demo``: fixed-iteration episodes print the same lines on every run."""
+import argparse
+import re
+
+import pytest
+
+from torchrl_voila.cli import demo
+
+
+def _args(*argv):
+    parser = argparse.ArgumentParser()
+    demo.configure(parser)
+    return parser.parse_args(list(argv))
+
+
+def test_demo_is_reproducible_and_reports_each_episode(capsys):
+    argv = ("--problem", "tiger", "--num-iterations", "1", "--episodes", "2", "--seed", "3")
+    outputs = []
+    for _ in range(2):
+        assert demo.run(_args(*argv)) == 0
+        outputs.append(capsys.readouterr().out)
+    strip_times = [re.sub(r"\(\d+\.\d s\)", "", out) for out in outputs]
+    assert strip_times[0] == strip_times[1]
+    lines = outputs[0].splitlines()
+    assert lines[0] == "tiger with vopp (1 iterations/step):"
+    assert [line.split(":")[0].strip() for line in lines[1:3]] == ["episode seed 3", "episode seed 4"]
+    returns = [float(re.search(r"return (-?\d+\.\d+)", line).group(1)) for line in lines[1:3]]
+    mean = float(re.match(r"mean discounted return (-?\d+\.\d+), \d/2 successes$", lines[3]).group(1))
+    assert abs(mean - sum(returns) / 2) <= 0.01  # the printed returns are rounded
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (("--episodes", "0"), "--episodes"),
+        (("--num-iterations", "0"), "--num-iterations"),
+        (("--planner", "random", "--num-iterations", "2"), "--budget"),
+    ],
+)
+def test_demo_bad_arguments_are_named(argv, message):
+    with pytest.raises(SystemExit, match=message):
+        demo.run(_args(*argv))
+
+
+def test_budget_and_iterations_are_exclusive():
+    with pytest.raises(SystemExit):
+        _args("--budget", "0.1", "--num-iterations", "3")
