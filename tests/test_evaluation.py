@@ -2,6 +2,10 @@
 from __future__ import annotations
 
 import functools
+import os
+import subprocess
+import sys
+import time
 import math
 
 import pytest
@@ -165,3 +169,71 @@ def test_format_table_rows_and_columns():
     assert "50.0 % ± 10.0" in format_table({"vopp": {0.1: cell(0, 0)}}, metric="success")
     with pytest.raises(ValueError, match="metric"):
         format_table({}, metric="median")
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux-only")
+def test_workers_die_with_a_killed_parent(tmp_path):
+    # A parent running evaluate() with 2 workers is SIGKILLed mid-episode: no worker may outlive it.
+    script = tmp_path / "parent.py"
+    # Its episodes never end (the policy sleeps), so a worker that survives is an orphan.
+    script.write_text(
+        "import time\n"
+        "from tensordict.nn import TensorDictModuleBase\n"
+        "from torchrl_voila.trainers.evaluation import evaluate\n"
+        "class Sleeper(TensorDictModuleBase):\n"
+        "    in_keys, out_keys = ['observation'], ['action']\n"
+        "    def __init__(self, model, seed=0):\n"
+        "        super().__init__()\n"
+        "    def forward(self, td):\n"
+        "        time.sleep(3600)\n"
+        "if __name__ == '__main__':\n"
+        "    evaluate('tiger', Sleeper, episodes=4, workers=2, progress=False)\n"
+    )
+    parent = subprocess.Popen([sys.executable, str(script)])
+    try:
+        deadline = time.monotonic() + 120
+        children = []
+        while time.monotonic() < deadline and len(children) < 2:
+            time.sleep(0.5)
+            children = _child_pids(parent.pid)
+        assert len(children) >= 2, "the pool's workers did not start"
+        time.sleep(1.0)  # let them get into their episodes
+    finally:
+        parent.kill()
+        parent.wait()
+    deadline = time.monotonic() + 30
+    alive = children
+    while alive and time.monotonic() < deadline:
+        time.sleep(0.2)
+        alive = [pid for pid in alive if _is_alive(pid)]
+    assert not alive, f"workers {alive} outlived their parent"
+
+
+def _child_pids(parent_pid):
+    pids = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as stat:
+                    fields = stat.read().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == parent_pid and b"spawn_main" in _cmdline(entry):
+                pids.append(int(entry))
+    return pids
+
+
+def _cmdline(pid):
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as cmdline:
+            return cmdline.read()
+    except OSError:
+        return b""
+
+
+def _is_alive(pid):
+    try:
+        with open(f"/proc/{pid}/stat") as stat:
+            return stat.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False

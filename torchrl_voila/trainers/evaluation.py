@@ -19,7 +19,11 @@ from __future__ import annotations
 import dataclasses
 import importlib
 import math
+import ctypes
 import multiprocessing
+import os
+import signal
+import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from typing import Callable, Mapping, Sequence
@@ -266,7 +270,26 @@ class _EvaluationSpec:
 _WORKER: dict = {}
 
 
-def _worker_init(spec: _EvaluationSpec) -> None:
+def _die_with_parent(parent_pid: int) -> None:
+    """Linux: have the kernel SIGTERM this worker when its parent process dies.
+
+    A ``voila bench`` killed with SIGTERM/SIGKILL runs no cleanup, and its pool's workers
+    would otherwise play out their episodes as orphans, holding the CPU.
+    """
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, int(signal.SIGTERM), 0, 0, 0)  # 1 = PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent_pid:  # the parent died before the request took effect
+        os._exit(1)
+
+
+def _worker_init(spec: _EvaluationSpec, parent_pid: int | None = None) -> None:
+    if parent_pid is not None:
+        _die_with_parent(parent_pid)
     torch.set_num_threads(1)  # one core per worker: workers share the machine
     _WORKER["spec"] = spec
     _WORKER["env"], _WORKER["policy"] = spec.build()
@@ -354,11 +377,20 @@ def evaluate(
         else:
             context = multiprocessing.get_context("spawn")
             with ProcessPoolExecutor(
-                max_workers=min(workers, episodes), mp_context=context, initializer=_worker_init, initargs=(spec,)
+                max_workers=min(workers, episodes), mp_context=context, initializer=_worker_init,
+                initargs=(spec, os.getpid()),
             ) as pool:
                 futures = [pool.submit(_worker_episode, episode_seed) for episode_seed in seeds]
-                for future in as_completed(futures):
-                    record(future.result())
+                try:
+                    for future in as_completed(futures):
+                        record(future.result())
+                except BaseException:
+                    # Ctrl-C or a failed episode: stop the other episodes now instead of
+                    # waiting for them in the pool's shutdown.
+                    pool.shutdown(wait=False, cancel_futures=True)
+                    for process in list((getattr(pool, "_processes", None) or {}).values()):
+                        process.terminate()
+                    raise
     finally:
         bar.close()
     return [results[s] for s in seeds]
