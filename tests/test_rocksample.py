@@ -241,7 +241,7 @@ def greedy_tour_value(model, position, rocks, exited):
 
 @pytest.mark.parametrize("size", [(7, 8), (11, 11), (5, 4)])
 def test_leaf_value_matches_scalar_reference(size):
-    model = RockSample(*size, seed=5)
+    model = RockSample(*size, seed=5, heuristic="tour")
     n_grid, k = size
     gen = torch.Generator().manual_seed(3)
     num = 300
@@ -272,7 +272,7 @@ def test_leaf_value_batch_shape_and_device_consistency():
 
 def test_leaf_value_lies_between_blind_east_and_the_mdp_value():
     """The heuristic is a feasible full-information policy's return: >= walking east, <= MDP optimum."""
-    model = RockSample(4, 3, seed=2)
+    model = RockSample(4, 3, seed=2, heuristic="tour")
     n, k, gamma = 4, 3, model.discount
     # Every non-exited state: position x rock bits.
     xs, ys, bits = torch.meshgrid(torch.arange(n), torch.arange(n), torch.arange(2**k), indexing="ij")
@@ -305,6 +305,19 @@ def test_leaf_value_lies_between_blind_east_and_the_mdp_value():
     assert (heuristic <= value + 1e-4).all()
     # Not vacuous: with good rocks around, the tour beats walking east somewhere.
     assert (heuristic > blind_east + 1.0).any()
+
+
+def test_exit_heuristic_is_walking_east():
+    model = RockSample(7, 8, seed=0)  # the default heuristic
+    gen = torch.Generator().manual_seed(0)
+    state = make_state(
+        model, torch.randint(7, (200, 2), generator=gen), torch.rand(200, 8, generator=gen) < 0.5,
+        torch.rand(200, generator=gen) < 0.1,
+    )
+    expected = torch.where(state["exited"], 0.0, 10.0 * 0.95 ** (6 - state["position"][:, 0].float()))
+    torch.testing.assert_close(model.leaf_value(state), expected)
+    with pytest.raises(ValueError, match="heuristic"):
+        RockSample(7, 8, heuristic="greedy")
 
 
 def test_out_of_range_actions_are_rejected():

@@ -33,6 +33,13 @@ FIRST_CHECK = 5
 BAD, GOOD, NONE = 0, 1, 2
 
 EXIT_REWARD = 10.0
+#: Leaf heuristics: ``"exit"`` (walk east at once: DESPOT's lower bound, which assumes no
+#: information) or ``"tour"`` (greedy full-information tour, optimistic). Measured with VOPP
+#: (4 iterations x 500 simulations per step, seeds 100-105): "exit" 14.0 in about 15 steps per
+#: episode, "tour" 5.8 with 5 of 6 episodes running the full 90 steps: a leaf that takes the
+#: rocks' states for granted makes one more CHECK always look better than leaving. With 20 x
+#: 1,000 the two are close (15.5 and 16.6), but "tour" episodes last 45-90 steps.
+HEURISTICS = ("exit", "tour")
 ILLEGAL_REWARD = -100.0
 GOOD_ROCK_REWARD = 10.0
 BAD_ROCK_REWARD = -10.0
@@ -60,6 +67,8 @@ class RockSample(POMDPModel):
         discount: discount factor (DESPOT default 0.95).
         max_episode_steps: truncation length (DESPOT ``sim_len`` 90).
         half_efficiency_distance: distance at which a CHECK is right with probability 0.75.
+        heuristic: leaf value: ``"exit"`` (default: walk east at once, ``10 * gamma ** (n - 1 - x)``)
+            or ``"tour"`` (the greedy full-information tour of :meth:`_leaf_value`).
         device: where the model's tensors live.
         seed: seed of the model's generator; for non-standard sizes also of the rock layout.
 
@@ -86,6 +95,7 @@ class RockSample(POMDPModel):
         max_episode_steps: int = 90,
         *,
         half_efficiency_distance: float = 20.0,
+        heuristic: str = "exit",
         device="cpu",
         seed: int | None = 0,
     ) -> None:
@@ -97,6 +107,9 @@ class RockSample(POMDPModel):
             raise ValueError(f"RockSample: k must lie in [1, n*n = {n * n}], got {k}")
         if half_efficiency_distance <= 0:
             raise ValueError(f"half_efficiency_distance must be > 0, got {half_efficiency_distance}")
+        if heuristic not in HEURISTICS:
+            raise ValueError(f"RockSample: heuristic must be one of {HEURISTICS}, got {heuristic!r}")
+        self.heuristic = heuristic
         self.n, self.k = n, k
         self.discount = float(discount)
         self.max_episode_steps = int(max_episode_steps)
@@ -249,7 +262,8 @@ class RockSample(POMDPModel):
 
     # ------------------------------------------------------------------ heuristic
     def _leaf_value(self, state, depth, generator):
-        """Greedy full-information tour ("APPROX" in DESPOT), best truncation.
+        """``heuristic="exit"``: walk east at once. ``"tour"``: greedy full-information tour
+        ("APPROX" in DESPOT), best truncation.
 
         In a particle the rock states are known, so the rover can follow this executable
         policy: repeatedly walk (Manhattan) to the nearest remaining good rock and sample it;
@@ -264,6 +278,8 @@ class RockSample(POMDPModel):
         """
         gamma, k = self.discount, self.k
         last = self.n - 1
+        if self.heuristic == "exit":
+            return torch.where(state["exited"], 0.0, EXIT_REWARD * gamma ** (last - state["position"][:, 0].float()))
         position = state["position"].to(torch.int32)
         remaining = state["rocks"].clone()
         # Tie-break keys distance * k + rock id (unique per row, so the nearest rock is the same
