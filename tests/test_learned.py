@@ -165,3 +165,39 @@ def test_vopp_plans_with_the_learned_model():
         pytest.skip(f"VOPP cannot plan with continuous observations yet: {err}")
     assert rollout["action"].shape == (2,)
     assert bool(((rollout["action"] >= 0) & (rollout["action"] < 9)).all())
+
+
+def _accuracy_script():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "learned_model_accuracy.py"
+    spec = importlib.util.spec_from_file_location("learned_model_accuracy", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_accuracy_benchmark_ranks_with_the_exact_likelihood_and_runs_end_to_end(tmp_path):
+    script = _accuracy_script()
+    task = FloorPositioning(seed=0)
+    gen = torch.Generator().manual_seed(0)
+    states = task.initial_belief(64, generator=gen)["state"]
+    actions = torch.randint(9, (64,), generator=gen)
+    observations = task.step(TensorDict({"state": states, "action": actions}, [64]), generator=gen)["next", "observation"]
+    # Separate the exact likelihood's (near-perfect) ranking from an uninformative one.
+    auc, top1 = script.ranking(task.observation_log_prob, states, actions, observations, 64)
+    assert auc > 0.9 and top1 > 0.1  # chance: 0.5 and 1/64; candidates from the start region: close, and mirrored across floors
+    constant = lambda s, a, o: torch.zeros(a.shape[0])  # noqa: E731
+    assert script.ranking(constant, states, actions, observations, 64)[0] == pytest.approx(0.5)
+    # The whole script on an untrained tiny model: held-out data, figures, an atomic JSON.
+    path = tmp_path / "learned_model.pt"
+    tiny_model().save(path)
+    out = tmp_path / "accuracy.json"
+    assert script.main(["--run", str(path), "--transitions", "600", "--candidates", "32", "--json", str(out)]) == 0
+    import json
+
+    figures = json.loads(out.read_text())
+    assert figures["held_out_transitions"] == 600 and figures["true_dynamics_deterministic"] is True
+    assert figures["likelihood_auc_exact"] > 0.95
+    assert 0.0 <= figures["likelihood_auc_learned"] <= 1.0 and figures["transition_error_mean"] > 0

@@ -1,0 +1,133 @@
+"""How close a learned VOiLA model is to the true one, on held-out random-policy transitions.
+
+Collects fresh transitions of the model's problem (a seed the training data did not use) with
+the same random policy as ``voila collect``, then reports:
+
+* transition error: ``|f_T(s, a, omega) - s'|`` in the state's flat encoding (for
+  FloorPositioning, metres), against the recorded next state;
+* observation error: ``|f_Z(s', a, omega) - o|`` per component, beside the same figure for a
+  fresh draw of the true model (two independent noises: that is the floor);
+* likelihood ranking, as the particle filter uses it: for each held-out observation ``o_j``
+  (with its action), the recorded ``s'_j`` against the other candidates' states ``s'_i``.
+  AUC = P(l(s'_j, a_j, o_j) > l(s'_i, a_j, o_j)), and top-1 = how often the recorded state
+  scores highest, for the learned ``l`` and for the exact ``observation_log_prob``.
+
+    python benchmarks/learned_model_accuracy.py --run runs/fp
+    python benchmarks/learned_model_accuracy.py --run runs/fp/learned_model.pt --transitions 5000 --json acc.json
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+import torch
+
+from torchrl_voila.data import collect_transitions, load_transitions
+from torchrl_voila.envs import LearnedPOMDPModel
+
+
+def ranking(log_likelihood, states, actions, observations, candidates: int) -> tuple[float, float]:
+    """AUC and top-1 of the recorded state among ``candidates`` states, per observation.
+
+    ``log_likelihood(state, action, observation)`` is evaluated on all ``candidates**2``
+    (state i, observation j) pairs at once, each with observation j's action.
+    """
+    m = candidates
+    i = torch.arange(m).repeat(m)  # state index, fastest
+    j = torch.arange(m).repeat_interleave(m)  # observation index
+    scores = log_likelihood(states[i], actions[j], observations[j]).reshape(m, m)  # [j, i]
+    positive = scores.diagonal().unsqueeze(1)
+    off_diagonal = ~torch.eye(m, dtype=torch.bool)
+    auc = ((positive > scores).float() + 0.5 * (positive == scores).float())[off_diagonal].mean()
+    top1 = (scores.argmax(1) == torch.arange(m)).float().mean()
+    return float(auc), float(top1)
+
+
+def evaluate_accuracy(model: LearnedPOMDPModel, data, *, candidates: int, seed: int) -> dict:
+    """The figures of the module docstring for ``model`` on the held-out ``data``."""
+    task = model.task_model
+    gen = torch.Generator().manual_seed(seed)
+    state, action = data["state"], data["action"]
+    next_state, observation = data["next", "state"], data["next", "observation"]
+    n = action.shape[0]
+    learned_next = model.step(data.select("state", "action").clone(), generator=gen)["next"]
+    state_error = (model.state_codec.encode(learned_next["state"]) - model.state_codec.encode(next_state)).norm(dim=-1)
+
+    def observe(m, generator):
+        # Observations of the *recorded* next state: f_Z alone, without f_T's error.
+        td = data.select("state", "action").clone()
+        if m is task:
+            return task.step(td, generator=generator)["next", "observation"]
+        omega = torch.randn(n, m.observation_codec.dim, generator=generator)
+        encoded = m.observation_generator(m.state_codec.encode(next_state), action, omega)
+        return m.observation_codec.decode(encoded)
+
+    codec = model.observation_codec
+    learned_obs_error = (codec.encode(observe(model, gen)) - codec.encode(observation)).abs()
+    true_obs_error = (codec.encode(observe(task, gen)) - codec.encode(observation)).abs()
+    m = min(candidates, n)
+    pick = torch.randperm(n, generator=gen)[:m]
+    states_m, actions_m, obs_m = next_state[pick], action[pick], observation[pick]
+    learned_auc, learned_top1 = ranking(model.observation_log_prob, states_m, actions_m, obs_m, m)
+    exact_auc, exact_top1 = ranking(task.observation_log_prob, states_m, actions_m, obs_m, m)
+    deterministic = bool((task.step(data.select("state", "action").clone(), generator=gen)["next", "state"]
+                          .apply(lambda x: x.float()) == next_state.apply(lambda x: x.float())).all())
+    return {
+        "held_out_transitions": n,
+        "transition_error_mean": float(state_error.mean()),
+        "transition_error_median": float(state_error.median()),
+        "transition_error_p95": float(state_error.quantile(0.95)),
+        "true_dynamics_deterministic": deterministic,
+        "observation_abs_error_learned": float(learned_obs_error.mean()),
+        "observation_abs_error_true_model": float(true_obs_error.mean()),
+        "likelihood_candidates": m,
+        "likelihood_auc_learned": learned_auc,
+        "likelihood_auc_exact": exact_auc,
+        "likelihood_top1_learned": learned_top1,
+        "likelihood_top1_exact": exact_top1,
+    }
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--run", required=True, help="run folder of `voila train` or a learned_model.pt")
+    parser.add_argument("--transitions", type=int, default=5000, help="held-out transitions (default 5,000)")
+    parser.add_argument("--candidates", type=int, default=256, help="states ranked per observation (default 256)")
+    parser.add_argument("--seed", type=int, default=12345, help="seed of the held-out data (not the training seed)")
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--json", default=None, help="also write the figures to this file")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    path = Path(args.run)
+    path = path / "learned_model.pt" if path.is_dir() else path
+    if not path.is_file():
+        print(f"learned_model_accuracy: no learned model at {path}", file=sys.stderr)
+        return 2
+    model = LearnedPOMDPModel.load(path)
+    problem = model.problem or {}
+    if "name" not in problem:
+        print(f"learned_model_accuracy: {path} records no problem", file=sys.stderr)
+        return 2
+    with tempfile.TemporaryDirectory() as scratch, torch.no_grad():
+        collect_transitions(problem["name"], args.transitions, Path(scratch) / "data",
+                            problem_kwargs=problem.get("kwargs", {}), seed=args.seed, progress=False, verbose=False)
+        buffer = load_transitions(Path(scratch) / "data", scratch_dir=scratch)
+        data = buffer[:]
+        data = data.to_tensordict() if hasattr(data, "to_tensordict") else data
+        figures = evaluate_accuracy(model, data, candidates=args.candidates, seed=args.seed)
+    figures = {"model": str(path), "problem": problem["name"], **figures}
+    width = max(map(len, figures))
+    for key, value in figures.items():
+        print(f"{key:<{width}}  {value:.4g}" if isinstance(value, float) else f"{key:<{width}}  {value}")
+    if args.json:
+        from torchrl_voila.data.atomic import atomic_write_json
+
+        atomic_write_json(args.json, figures)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
