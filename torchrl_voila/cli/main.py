@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 __all__ = ["main", "SUBCOMMANDS"]
@@ -32,6 +33,10 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    # TorchRL logs every storage it allocates at INFO, which buries the command's own output;
+    # it reads this variable when first imported, here and in every worker process we spawn.
+    # Set RL_LOGGING_LEVEL=INFO to see those lines again.
+    os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
     argv = list(sys.argv[1:] if argv is None else argv)
     command = argv[0] if argv and argv[0] in SUBCOMMANDS else None
     parser = build_parser(only=command)
