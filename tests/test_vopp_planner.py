@@ -99,6 +99,21 @@ def test_rocksample_value_descends_toward_the_optimum_with_more_iterations():
     assert blind_east < 20.0 < more < few
 
 
+def test_rocksample_value_rises_toward_the_optimum_from_the_exit_heuristic():
+    # With the default leaf (walk east and exit: 10 * 0.95**6 = 7.35, no information) the root
+    # value starts near that lower bound and rises toward the optimum (about 21.4) as the
+    # tree finds rocks worth checking and sampling.
+    from torchrl_voila.envs import make_model
+
+    model = make_model("rocksample", n=7, k=8, seed=0)
+    belief = model.initial_belief(4000).unsqueeze(0)
+    few = run(model, belief, num_iterations=5, num_simulations=1000)[1]["root_value"].item()
+    more = run(model, belief, num_iterations=60, num_simulations=1000)[1]["root_value"].item()
+    blind_east = 10 * 0.95**6
+    assert abs(few - blind_east) < 1.5
+    assert blind_east + 3.0 < more < 21.4
+
+
 # ---------------------------------------------------------------------- small hand-made models
 class CoinChain(POMDPModel):
     """State: step count ``t`` and a hidden coin; reward 1 per step (plus ``action_bonus`` per
