@@ -310,6 +310,8 @@ def test_particle_depletion_all_terminal_and_prior_fallback():
     with pytest.warns(RuntimeWarning, match="depletion"):
         new, ess = ParticleFilter(model).update(belief, east, torch.tensor([2]))
     assert new.batch_size == (1, num_particles) and torch.isfinite(ess).all()
+    # The row keeps its pre-step particles, not a belief of finished episodes.
+    assert (new["state", "position"] == torch.tensor([6, 2])).all() and not new["state", "exited"].any()
     # depletion="prior" redraws the row from the initial belief.
     pf = ParticleFilter(model, depletion="prior")
     belief = rocksample_belief(model, [(3, 3), (4, 4)], num_particles)

@@ -6,9 +6,14 @@ that reached a terminal state get weight zero: the real episode went on), resamp
 apply the problem's own rejuvenation. All of it is batched over ``B`` and ``P``.
 
 Depletion (every weight of a row zero or NaN, i.e. the observation is impossible under all
-particles) never crashes and never yields NaN: the row keeps its propagated particles with
-uniform weights (or, with ``depletion="prior"``, redraws them from the initial belief), and a
-warning is issued once per filter.
+particles) never crashes and never yields NaN: the row keeps its non-terminal propagated
+particles with uniform weights (or, with ``depletion="prior"``, redraws them from the initial
+belief), and a warning is issued once per filter. A row whose every propagated particle
+reached a terminal state, although the real episode went on, keeps its particles from before
+the step: the model expected the episode to end there, so its best guess is that the state
+did not change (a learned model one step from a goal does this when its error puts every
+particle inside the goal while the real robot stops just short of it; taking the terminal
+particles instead would leave the planner a belief of finished episodes).
 """
 from __future__ import annotations
 
@@ -181,6 +186,10 @@ class ParticleFilter(TensorDictModuleBase):
         idx = _RESAMPLERS[self.resampling](weights, gen)
         rows = torch.arange(b, device=idx.device).unsqueeze(1)
         new_state = nxt["state"][rows, idx]
+        if depleted.any():
+            all_terminal = depleted & nxt["terminated"].all(-1)
+            if all_terminal.any():
+                new_state[all_terminal] = belief["state"][all_terminal]
         new_belief = TensorDict({"state": new_state}, batch_size=belief.batch_size, device=belief.device)
 
         if depleted.any() and self.depletion == "prior":
