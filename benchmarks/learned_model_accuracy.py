@@ -10,7 +10,11 @@ the same random policy as ``voila collect``, then reports:
 * likelihood ranking, as the particle filter uses it: for each held-out observation ``o_j``
   (with its action), the recorded ``s'_j`` against the other candidates' states ``s'_i``.
   AUC = P(l(s'_j, a_j, o_j) > l(s'_i, a_j, o_j)), and top-1 = how often the recorded state
-  scores highest, for the learned ``l`` and for the exact ``observation_log_prob``.
+  scores highest, for the learned ``l`` and for the exact ``observation_log_prob``;
+* spurious evidence: over the (state, other state, observation) triples that the exact
+  likelihood can hardly tell apart (log-ratio under 1 nat), the mean error of the learned
+  log-ratio. The filter multiplies these ratios step after step, so a few nats per step
+  become a confident belief in the wrong state (FloorPositioning's mirrored floors).
 
     python benchmarks/learned_model_accuracy.py --run runs/fp
     python benchmarks/learned_model_accuracy.py --run runs/fp/learned_model.pt --transitions 5000 --json acc.json
@@ -29,21 +33,40 @@ from torchrl_voila.data import collect_transitions, load_transitions
 from torchrl_voila.envs import LearnedPOMDPModel
 
 
-def ranking(log_likelihood, states, actions, observations, candidates: int) -> tuple[float, float]:
-    """AUC and top-1 of the recorded state among ``candidates`` states, per observation.
-
-    ``log_likelihood(state, action, observation)`` is evaluated on all ``candidates**2``
-    (state i, observation j) pairs at once, each with observation j's action.
-    """
+def pair_scores(log_likelihood, states, actions, observations, candidates: int) -> torch.Tensor:
+    """``scores[j, i] = log_likelihood(state_i, action_j, observation_j)``, all pairs at once."""
     m = candidates
     i = torch.arange(m).repeat(m)  # state index, fastest
     j = torch.arange(m).repeat_interleave(m)  # observation index
-    scores = log_likelihood(states[i], actions[j], observations[j]).reshape(m, m)  # [j, i]
+    return log_likelihood(states[i], actions[j], observations[j]).reshape(m, m).double()
+
+
+def ranking(log_likelihood, states, actions, observations, candidates: int) -> tuple[float, float]:
+    """AUC and top-1 of the recorded state among ``candidates`` states, per observation."""
+    m = candidates
+    scores = pair_scores(log_likelihood, states, actions, observations, m)
     positive = scores.diagonal().unsqueeze(1)
     off_diagonal = ~torch.eye(m, dtype=torch.bool)
     auc = ((positive > scores).float() + 0.5 * (positive == scores).float())[off_diagonal].mean()
     top1 = (scores.argmax(1) == torch.arange(m)).float().mean()
     return float(auc), float(top1)
+
+
+def spurious_evidence(learned: torch.Tensor, exact: torch.Tensor, threshold: float = 1.0) -> tuple[float, int]:
+    """Mean ``|learned log-ratio - exact log-ratio|`` over the pairs the exact one barely separates.
+
+    ``learned[j, i]``, ``exact[j, i]``: scores of state ``i`` for observation ``j`` (the
+    recorded state of ``j`` is ``i = j``). Returns the mean (NaN without such pairs) and the
+    number of pairs with ``|exact log-ratio| < threshold``.
+    """
+    m = learned.shape[0]
+    learned_ratio = learned.diagonal().unsqueeze(1) - learned
+    exact_ratio = exact.diagonal().unsqueeze(1) - exact
+    hard = (exact_ratio.abs() < threshold) & ~torch.eye(m, dtype=torch.bool)
+    count = int(hard.sum())
+    if count == 0:
+        return float("nan"), 0
+    return float((learned_ratio - exact_ratio).abs()[hard].mean()), count
 
 
 def evaluate_accuracy(model: LearnedPOMDPModel, data, *, candidates: int, seed: int) -> dict:
@@ -73,6 +96,10 @@ def evaluate_accuracy(model: LearnedPOMDPModel, data, *, candidates: int, seed: 
     states_m, actions_m, obs_m = next_state[pick], action[pick], observation[pick]
     learned_auc, learned_top1 = ranking(model.observation_log_prob, states_m, actions_m, obs_m, m)
     exact_auc, exact_top1 = ranking(task.observation_log_prob, states_m, actions_m, obs_m, m)
+    spurious, num_hard = spurious_evidence(
+        pair_scores(model.observation_log_prob, states_m, actions_m, obs_m, m),
+        pair_scores(task.observation_log_prob, states_m, actions_m, obs_m, m),
+    )
     deterministic = bool((task.step(data.select("state", "action").clone(), generator=gen)["next", "state"]
                           .apply(lambda x: x.float()) == next_state.apply(lambda x: x.float())).all())
     return {
@@ -88,6 +115,8 @@ def evaluate_accuracy(model: LearnedPOMDPModel, data, *, candidates: int, seed: 
         "likelihood_auc_exact": exact_auc,
         "likelihood_top1_learned": learned_top1,
         "likelihood_top1_exact": exact_top1,
+        "hard_pairs": num_hard,
+        "spurious_evidence_nats": spurious,
     }
 
 

@@ -190,6 +190,17 @@ def test_accuracy_benchmark_ranks_with_the_exact_likelihood_and_runs_end_to_end(
     assert auc > 0.9 and top1 > 0.1  # chance: 0.5 and 1/64; candidates from the start region: close, and mirrored across floors
     constant = lambda s, a, o: torch.zeros(a.shape[0])  # noqa: E731
     assert script.ranking(constant, states, actions, observations, 64)[0] == pytest.approx(0.5)
+    # Spurious evidence: zero for the exact likelihood against itself; a state-dependent
+    # offset shows up in full on the pairs the exact likelihood cannot separate.
+    exact = script.pair_scores(task.observation_log_prob, states, actions, observations, 64)
+    error, count = script.spurious_evidence(exact, exact)
+    assert count > 0 and error == 0.0
+    offset = torch.where(task.floor_index(states["position"]) == 1, 2.0, 0.0).double()
+    error, _ = script.spurious_evidence(exact + offset.unsqueeze(0), exact)
+    mirrored = (exact.diagonal().unsqueeze(1) - exact).abs() < 1.0
+    floors_differ = offset.unsqueeze(1) != offset.unsqueeze(0)  # [j, i]: rows j, columns i
+    expected = (2.0 * (mirrored & floors_differ & ~torch.eye(64, dtype=torch.bool))).double()
+    assert error == pytest.approx(float(expected[mirrored & ~torch.eye(64, dtype=torch.bool)].mean()))
     # The whole script on an untrained tiny model: held-out data, figures, an atomic JSON.
     path = tmp_path / "learned_model.pt"
     tiny_model().save(path)
@@ -201,3 +212,4 @@ def test_accuracy_benchmark_ranks_with_the_exact_likelihood_and_runs_end_to_end(
     assert figures["held_out_transitions"] == 600 and figures["true_dynamics_deterministic"] is True
     assert figures["likelihood_auc_exact"] > 0.95
     assert 0.0 <= figures["likelihood_auc_learned"] <= 1.0 and figures["transition_error_mean"] > 0
+    assert figures["hard_pairs"] >= 0
