@@ -2,9 +2,8 @@
 
 The README's first command ends with it, so it must finish in well under a minute on a laptop
 CPU and print something a person can read. By default the planner runs a fixed number of
-search iterations per step, so the episode (and its printed line) is the same on every
-machine and under any load; ``--budget`` plans on the wall clock instead, as ``voila bench``
-does.
+search iterations per step, so the episodes (and their printed lines) do not depend on the
+machine's load; ``--budget`` plans on the wall clock instead, as ``voila bench`` does.
 Episode ``i`` is seeded ``seed + i``, as in ``voila bench``.
 """
 from __future__ import annotations
@@ -23,8 +22,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     limit = parser.add_mutually_exclusive_group()
     limit.add_argument(
         "--num-iterations", type=int, default=None,
-        help=f"search iterations per step (default {DEFAULT_ITERATIONS}: about 0.1 s per Navigation step "
-             "on one CPU thread, and the same episode on every machine; VOPP only)",
+        help=f"search iterations per step (default {DEFAULT_ITERATIONS}: about 0.1 s of search per "
+             "Navigation step on one CPU thread, whatever the load; VOPP only)",
     )
     limit.add_argument("--budget", type=float, default=None, help="plan on the wall clock: seconds per step")
     parser.add_argument("--episodes", type=int, default=3, help="episodes (default 3)")

@@ -16,10 +16,10 @@ planner meets the same true start states (and, for problems with one, the same t
 """
 from __future__ import annotations
 
+import ctypes
 import dataclasses
 import importlib
 import math
-import ctypes
 import multiprocessing
 import os
 import signal
@@ -386,9 +386,11 @@ def evaluate(
                         record(future.result())
                 except BaseException:
                     # Ctrl-C or a failed episode: stop the other episodes now instead of
-                    # waiting for them in the pool's shutdown.
+                    # waiting for them in the pool's shutdown (which forgets its processes,
+                    # so take them first).
+                    processes = list((getattr(pool, "_processes", None) or {}).values())
                     pool.shutdown(wait=False, cancel_futures=True)
-                    for process in list((getattr(pool, "_processes", None) or {}).values()):
+                    for process in processes:
                         process.terminate()
                     raise
     finally:

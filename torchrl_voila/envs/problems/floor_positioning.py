@@ -298,8 +298,8 @@ class FloorPositioning(POMDPModel):
         The dynamics are deterministic, so without it resampling collapses the belief onto a
         few points that never move apart again; once none of them sits where the robot is,
         the sharp readings (noise 0.01) can only pick the least wrong point, which may be on
-        the other floor. Measured with the exact model at 0.1 s/step: without jitter 95 %
-        success over 100 episodes (four wrong goals), median 50 steps. A jitter that would
+        the other floor. Measured with the exact model at 0.1 s/step over 100 episodes: 95 %
+        success without jitter (four wrong goals; a loaded machine), 100 % with it. A jitter that would
         cross or touch a wall, leave the world or enter a goal (a terminal state the real
         episode has not reached) is not applied, so a particle never changes floor.
         """
