@@ -41,10 +41,13 @@ def pair_scores(log_likelihood, states, actions, observations, candidates: int) 
     return log_likelihood(states[i], actions[j], observations[j]).reshape(m, m).double()
 
 
-def ranking(log_likelihood, states, actions, observations, candidates: int) -> tuple[float, float]:
-    """AUC and top-1 of the recorded state among ``candidates`` states, per observation."""
-    m = candidates
-    scores = pair_scores(log_likelihood, states, actions, observations, m)
+def ranking(scores: torch.Tensor) -> tuple[float, float]:
+    """AUC and top-1 of the recorded state among the candidates, per observation.
+
+    ``scores[j, i]``: score of state ``i`` for observation ``j`` (:func:`pair_scores`); the
+    recorded state of observation ``j`` is ``i = j``.
+    """
+    m = scores.shape[0]
     positive = scores.diagonal().unsqueeze(1)
     off_diagonal = ~torch.eye(m, dtype=torch.bool)
     auc = ((positive > scores).float() + 0.5 * (positive == scores).float())[off_diagonal].mean()
@@ -73,35 +76,31 @@ def evaluate_accuracy(model: LearnedPOMDPModel, data, *, candidates: int, seed: 
     """The figures of the module docstring for ``model`` on the held-out ``data``."""
     task = model.task_model
     gen = torch.Generator().manual_seed(seed)
-    state, action = data["state"], data["action"]
+    action = data["action"]
     next_state, observation = data["next", "state"], data["next", "observation"]
     n = action.shape[0]
     learned_next = model.step(data.select("state", "action").clone(), generator=gen)["next"]
     state_error = (model.state_codec.encode(learned_next["state"]) - model.state_codec.encode(next_state)).norm(dim=-1)
 
-    def observe(m, generator):
-        # Observations of the *recorded* next state: f_Z alone, without f_T's error.
-        td = data.select("state", "action").clone()
-        if m is task:
-            return task.step(td, generator=generator)["next", "observation"]
-        omega = torch.randn(n, m.observation_codec.dim, generator=generator)
-        encoded = m.observation_generator(m.state_codec.encode(next_state), action, omega)
-        return m.observation_codec.decode(encoded)
-
+    # Observations of the *recorded* next state (f_Z alone, without f_T's error), and the true
+    # model stepped again from (s, a) for the same figure and the determinism check.
+    omega = torch.randn(n, model.observation_codec.dim, generator=gen)
+    learned_obs = model.observation_codec.decode(
+        model.observation_generator(model.state_codec.encode(next_state), action, omega)
+    )
+    true_again = task.step(data.select("state", "action").clone(), generator=gen)["next"]
     codec = model.observation_codec
-    learned_obs_error = (codec.encode(observe(model, gen)) - codec.encode(observation)).abs()
-    true_obs_error = (codec.encode(observe(task, gen)) - codec.encode(observation)).abs()
+    learned_obs_error = (codec.encode(learned_obs) - codec.encode(observation)).abs()
+    true_obs_error = (codec.encode(true_again["observation"]) - codec.encode(observation)).abs()
+    deterministic = bool(torch.equal(model.state_codec.encode(true_again["state"]), model.state_codec.encode(next_state)))
     m = min(candidates, n)
     pick = torch.randperm(n, generator=gen)[:m]
     states_m, actions_m, obs_m = next_state[pick], action[pick], observation[pick]
-    learned_auc, learned_top1 = ranking(model.observation_log_prob, states_m, actions_m, obs_m, m)
-    exact_auc, exact_top1 = ranking(task.observation_log_prob, states_m, actions_m, obs_m, m)
-    spurious, num_hard = spurious_evidence(
-        pair_scores(model.observation_log_prob, states_m, actions_m, obs_m, m),
-        pair_scores(task.observation_log_prob, states_m, actions_m, obs_m, m),
-    )
-    deterministic = bool((task.step(data.select("state", "action").clone(), generator=gen)["next", "state"]
-                          .apply(lambda x: x.float()) == next_state.apply(lambda x: x.float())).all())
+    learned_scores = pair_scores(model.observation_log_prob, states_m, actions_m, obs_m, m)
+    exact_scores = pair_scores(task.observation_log_prob, states_m, actions_m, obs_m, m)
+    learned_auc, learned_top1 = ranking(learned_scores)
+    exact_auc, exact_top1 = ranking(exact_scores)
+    spurious, num_hard = spurious_evidence(learned_scores, exact_scores)
     return {
         "held_out_transitions": n,
         "transition_error_mean": float(state_error.mean()),

@@ -186,10 +186,10 @@ def test_accuracy_benchmark_ranks_with_the_exact_likelihood_and_runs_end_to_end(
     actions = torch.randint(9, (64,), generator=gen)
     observations = task.step(TensorDict({"state": states, "action": actions}, [64]), generator=gen)["next", "observation"]
     # Separate the exact likelihood's (near-perfect) ranking from an uninformative one.
-    auc, top1 = script.ranking(task.observation_log_prob, states, actions, observations, 64)
+    auc, top1 = script.ranking(script.pair_scores(task.observation_log_prob, states, actions, observations, 64))
     assert auc > 0.9 and top1 > 0.1  # chance: 0.5 and 1/64; candidates from the start region: close, and mirrored across floors
     constant = lambda s, a, o: torch.zeros(a.shape[0])  # noqa: E731
-    assert script.ranking(constant, states, actions, observations, 64)[0] == pytest.approx(0.5)
+    assert script.ranking(script.pair_scores(constant, states, actions, observations, 64))[0] == pytest.approx(0.5)
     # Spurious evidence: zero for the exact likelihood against itself; a state-dependent
     # offset shows up in full on the pairs the exact likelihood cannot separate.
     exact = script.pair_scores(task.observation_log_prob, states, actions, observations, 64)
