@@ -95,6 +95,26 @@ def test_step_uses_the_networks_on_flat_vectors():
     assert log_prob.shape == (8,) and torch.allclose(log_prob, logit)
 
 
+def test_residual_transition_adds_the_generated_step_to_the_state(tmp_path):
+    model = tiny_model(transition_residual=True)
+    td = model.initial_belief(8, generator=torch.Generator().manual_seed(0))
+    td["action"] = torch.full((8,), 2)
+    gen = torch.Generator().manual_seed(11)
+    nxt = model.step(td, generator=gen)["next"]
+    gen.manual_seed(11)
+    omega_t = torch.randn(8, 2, generator=gen)
+    with torch.no_grad():
+        step = model.transition_generator(td["state", "position"], td["action"], omega_t)
+    expected = torch.minimum((td["state", "position"] + step).clamp(min=0), torch.tensor([2.0, 1.0]))
+    assert torch.allclose(nxt["state", "position"], expected)
+    # the flag travels with the saved model; without it the same networks give s' = f_T directly
+    model.save(tmp_path / "m.pt")
+    assert LearnedPOMDPModel.load(tmp_path / "m.pt").transition_residual is True
+    direct = tiny_model(transition_residual=False)
+    assert not torch.allclose(direct.step(td, generator=torch.Generator().manual_seed(11))["next", "state", "position"],
+                              nxt["state", "position"])
+
+
 def test_pomdp_env_over_the_learned_model_passes_check_env_specs():
     env = POMDPEnv(tiny_model(), batch_size=[4], seed=0)
     check_env_specs(env)
@@ -167,19 +187,19 @@ def test_vopp_plans_with_the_learned_model():
     assert bool(((rollout["action"] >= 0) & (rollout["action"] < 9)).all())
 
 
-def _accuracy_script():
+def _benchmark_script(name: str = "learned_model_accuracy"):
     import importlib.util
     from pathlib import Path
 
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "learned_model_accuracy.py"
-    spec = importlib.util.spec_from_file_location("learned_model_accuracy", path)
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
 
 
 def test_accuracy_benchmark_ranks_with_the_exact_likelihood_and_runs_end_to_end(tmp_path):
-    script = _accuracy_script()
+    script = _benchmark_script()
     task = FloorPositioning(seed=0)
     gen = torch.Generator().manual_seed(0)
     states = task.initial_belief(64, generator=gen)["state"]
@@ -213,3 +233,28 @@ def test_accuracy_benchmark_ranks_with_the_exact_likelihood_and_runs_end_to_end(
     assert figures["likelihood_auc_exact"] > 0.95
     assert 0.0 <= figures["likelihood_auc_learned"] <= 1.0 and figures["transition_error_mean"] > 0
     assert figures["hard_pairs"] >= 0
+
+
+class _FloorBiasedLikelihood(FloorPositioning):
+    """The true sensor plus one nat of spurious evidence for the top floor at every update."""
+
+    def _observation_log_prob(self, next_state, action, observation):
+        top = (next_state["position"][..., 1] > 0.5).float()
+        return super()._observation_log_prob(next_state, action, observation) + top
+
+
+def test_floor_belief_drift_benchmark_flags_spurious_floor_evidence(tmp_path):
+    script = _benchmark_script("floor_belief_drift")
+    # 4,000 particles: with a 1 cm sensor fewer leave too few near the truth to keep both floors
+    exact = script.belief_drift(FloorPositioning(seed=0), runs=4, steps=6, particles=4000)
+    assert exact["runs_below_0.1"] == 0 and 0.25 < exact["mean_true_floor_probability"] < 0.75
+    # the true dynamics with a likelihood that favours the top floor: after 6 steps the
+    # bottom-floor runs (half of them) give their own floor about e^-6 of the mass
+    biased = script._Hybrid(FloorPositioning(seed=0), _FloorBiasedLikelihood(seed=0))
+    drift = script.belief_drift(biased, runs=4, steps=6, particles=4000)
+    assert drift["runs_below_0.01"] == 2 and drift["mean_abs_log_odds"] > 4.0
+    path = tmp_path / "learned_model.pt"
+    tiny_model().save(path)
+    out = script.main(["--run", str(path), "--runs", "2", "--steps", "2", "--particles", "64",
+                       "--json", str(tmp_path / "drift.json")])
+    assert out["runs"] == 2 and (tmp_path / "drift.json").exists()

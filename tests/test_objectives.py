@@ -484,3 +484,21 @@ def test_networks_accept_leading_batch_dims_and_normalise_in_data_units():
     assert norm.loc.tolist() == [2.0, 3.0] and norm.scale.tolist() == [1.0, 1.0]
     state = Generator(2, 3, 4, hidden_dim=8).state_dict()
     assert "sample_normalizer.loc" in state and "cond_normalizer.scale" in state
+
+
+def test_likelihood_fourier_features_keep_the_pairwise_contract_and_travel_in_the_state_dict():
+    torch.manual_seed(0)
+    lik = LikelihoodModel(2, 3, 4, hidden_dim=16, fourier_features=8)
+    s, a, o = torch.randn(5, 2), torch.randint(3, (5,)), torch.randn(7, 4)
+    logits = lik.pairwise_logits(s, a, o)
+    assert logits.shape == (5, 7)
+    torch.testing.assert_close(logits[:, :5].diagonal(), lik(s, a, o[:5]), atol=1e-5, rtol=1e-5)
+    # the frequencies are fixed buffers: a fresh model with the same kwargs and state_dict agrees
+    assert {"state_frequencies", "observation_frequencies"} <= set(lik.state_dict())
+    copy = LikelihoodModel(2, 3, 4, hidden_dim=16, fourier_features=8)
+    copy.load_state_dict(lik.state_dict())
+    torch.testing.assert_close(copy.pairwise_logits(s, a, o), logits)
+    # without them the model (and its state_dict) is the plain one
+    assert not any("frequencies" in key for key in LikelihoodModel(2, 3, 4, hidden_dim=16).state_dict())
+    with pytest.raises(ValueError, match="fourier_features"):
+        LikelihoodModel(2, 3, 4, fourier_features=-1)

@@ -80,6 +80,11 @@ def test_end_to_end_all_stages(data_dir, tmp_path):
     td = model.initial_belief(16)
     td["action"] = torch.randint(9, (16,))
     assert torch.isfinite(model.step(td)["next", "observation"]).all()
+    # f_T learned the step s' - s (the default): its denoiser standardised steps, not positions
+    assert model.transition_residual is True
+    denoiser = load_checkpoint(run / "checkpoints" / "diffusion.pt", kind="stage")["networks"]["transition_denoiser"]
+    step_scale = {k: v for k, v in denoiser.items() if k.startswith("sample_normalizer") and "scale" in k}
+    assert step_scale and all(float(v.max()) < 0.1 for v in step_scale.values())  # steps are <= 0.05; positions ~0.3-0.6
     # normalisation statistics were fitted on the data and travel with the model
     assert not torch.equal(model.likelihood.observation_normalizer.scale, torch.ones(4))
 

@@ -7,8 +7,10 @@ from torchrl_voila.data.collection import (
     load_transitions,
     read_manifest,
 )
+from torchrl_voila.data.samplers import NeighbourhoodSampler
 
 __all__ = [
+    "NeighbourhoodSampler",
     "SpecCodec",
     "TransitionDataError",
     "atomic_torch_save",

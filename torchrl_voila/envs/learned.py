@@ -54,12 +54,14 @@ class LearnedPOMDPModel(POMDPModel):
             ``leaf_value`` (when the problem defines its own heuristic; otherwise the default
             random rollout runs on the *learned* dynamics).
         transition_generator: ``f_T``, called as ``f(cond=s, action, noise) -> s'`` on flat
-            vectors in data units (e.g. :class:`~torchrl_voila.modules.Generator`).
+            vectors in data units (e.g. :class:`~torchrl_voila.modules.Generator`), or
+            ``-> s' - s`` with ``transition_residual=True``.
         observation_generator: ``f_Z``, ``f(cond=s', action, noise) -> o``.
         likelihood: ``l(s', a, o) -> logit[N]`` (e.g. :class:`~torchrl_voila.modules.LikelihoodModel`).
         network_kwargs: constructor kwargs of each network (by name), so :meth:`save` can
             rebuild them; the trainer fills it in.
         problem: ``{"name": ..., "kwargs": {...}}`` of the task (lets :meth:`load` rebuild it).
+        transition_residual: ``f_T`` returns the step ``s' - s`` (default ``False``: ``s'``).
         device, seed: as for every model (default device: the task model's).
 
     Examples:
@@ -91,6 +93,7 @@ class LearnedPOMDPModel(POMDPModel):
         *,
         network_kwargs: dict[str, dict] | None = None,
         problem: dict | None = None,
+        transition_residual: bool = False,
         device=None,
         seed: int | None = 0,
     ) -> None:
@@ -124,6 +127,7 @@ class LearnedPOMDPModel(POMDPModel):
             net.requires_grad_(False)
         self.network_kwargs = {name: dict(kw) for name, kw in (network_kwargs or {}).items()}
         self.problem = dict(problem) if problem is not None else None
+        self.transition_residual = bool(transition_residual)
         self._check_network_dims()
 
     def _build_codecs(self) -> None:
@@ -193,6 +197,8 @@ class LearnedPOMDPModel(POMDPModel):
         state_vector = self.state_codec.encode(state)
         omega_t = self._noise(n, self.state_codec.dim, generator)
         next_vector = self.transition_generator(state_vector, action, omega_t)  # s' = f_T(s, a, omega_T)
+        if self.transition_residual:  # f_T gave the step s' - s
+            next_vector = state_vector + next_vector
         next_state = self.state_codec.decode(next_vector)
         # Condition f_Z on the state actually returned (projected into the state space).
         next_vector = self.state_codec.encode(next_state)
@@ -239,6 +245,7 @@ class LearnedPOMDPModel(POMDPModel):
             "observation_dim": self.observation_codec.dim,
             "num_actions": self.num_actions,
             "problem": self.problem,
+            "transition_residual": self.transition_residual,
         }
 
     def save(self, path: str | os.PathLike) -> None:
@@ -281,7 +288,8 @@ class LearnedPOMDPModel(POMDPModel):
             except Exception as exc:  # noqa: BLE001 - report which network does not fit
                 raise CheckpointError(f"{path}: cannot rebuild network {name!r} ({entry['class']}): {exc}") from exc
             networks[name], kwargs[name] = net, entry["kwargs"]
-        model = cls(task_model, **networks, network_kwargs=kwargs, problem=problem, device=device, seed=seed)
+        model = cls(task_model, **networks, network_kwargs=kwargs, problem=problem,
+                    transition_residual=state.get("transition_residual", False), device=device, seed=seed)
         if (model.state_codec.dim, model.observation_codec.dim) != (state["state_dim"], state["observation_dim"]):
             raise ValueError(
                 f"{path} was trained for state dim {state['state_dim']} and observation dim "

@@ -449,15 +449,30 @@ class LikelihoodModel(_Wrappable):
         obs_dim: int,
         hidden_dim: int = 256,
         num_layers: int = 3,
+        fourier_features: int = 0,
+        fourier_scale: float = 5.0,
     ) -> None:
         super().__init__()
         if obs_dim < 1:
             raise ValueError(f"LikelihoodModel: obs_dim must be >= 1, got {obs_dim}")
+        if fourier_features < 0:
+            raise ValueError(f"LikelihoodModel: fourier_features must be >= 0, got {fourier_features}")
         self.state_dim, self.num_actions, self.obs_dim = int(state_dim), int(num_actions), int(obs_dim)
+        self.fourier_features = int(fourier_features)
+        extra = 2 * self.fourier_features
         self.net = ConditionalMLP(
-            obs_dim, 1, num_actions=num_actions, cond_dim=state_dim,
+            obs_dim + extra, 1, num_actions=num_actions, cond_dim=state_dim + extra if state_dim else 0,
             hidden_dim=hidden_dim, num_layers=num_layers,
         )
+        # Random Fourier features of the standardised inputs (fixed, part of the state_dict):
+        # a sharp sensor makes l vary over a few hundredths of a standard deviation, which a
+        # plain MLP on raw inputs smooths over.
+        if self.fourier_features:
+            gen = torch.Generator().manual_seed(0)
+            self.register_buffer("state_frequencies",
+                                 fourier_scale * torch.randn(max(self.state_dim, 1), self.fourier_features, generator=gen))
+            self.register_buffer("observation_frequencies",
+                                 fourier_scale * torch.randn(self.obs_dim, self.fourier_features, generator=gen))
         self.net.check_input_values = False
         self.state_normalizer = FeatureNormalizer(state_dim)
         self.observation_normalizer = FeatureNormalizer(obs_dim)
@@ -479,15 +494,25 @@ class LikelihoodModel(_Wrappable):
         _check_features(self.name, "observation", observation, batch if obs_batch is None else obs_batch, self.obs_dim)
         return batch
 
+    def _features(self, x: torch.Tensor, name: str) -> torch.Tensor:
+        if not self.fourier_features:
+            return x
+        angle = 2 * math.pi * (x @ getattr(self, name))
+        return torch.cat([x, angle.sin(), angle.cos()], dim=-1)
+
     def _state_part(self, next_state, action):
         state = self.state_normalizer.normalize(next_state) if self.state_dim else None
+        if state is not None:
+            state = self._features(state, "state_frequencies")
         return self.net.project_condition(state, action)
+
+    def _observation_part(self, observation):
+        obs = self._features(self.observation_normalizer.normalize(observation), "observation_frequencies")
+        return self.net.project_input(obs)
 
     def forward(self, next_state, action, observation) -> torch.Tensor:
         self._check(next_state, action, observation)
-        h = self._state_part(next_state, action) + self.net.project_input(
-            self.observation_normalizer.normalize(observation)
-        )
+        h = self._state_part(next_state, action) + self._observation_part(observation)
         return self.net.body(h).squeeze(-1)
 
     def pairwise_logits(self, next_state, action, observation) -> torch.Tensor:
@@ -504,7 +529,7 @@ class LikelihoodModel(_Wrappable):
             )
         self._check(next_state, action, observation, obs_batch=observation.shape[:1])
         state_part = self._state_part(next_state, action)  # [N, H]
-        obs_part = self.net.project_input(self.observation_normalizer.normalize(observation))  # [M, H]
+        obs_part = self._observation_part(observation)  # [M, H]
         return self.net.body(state_part.unsqueeze(1) + obs_part.unsqueeze(0)).squeeze(-1)
 
 

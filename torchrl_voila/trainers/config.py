@@ -13,12 +13,15 @@ STAGE_NETWORKS = {
     "likelihood": ("likelihood",),
 }
 #: Config fields a resumed run must share with the run that wrote its checkpoints.
-ARCHITECTURE_FIELDS = ("hidden_dim", "num_layers", "seed", "num_ode_steps", "distill_noise_draws")
+ARCHITECTURE_FIELDS = (
+    "hidden_dim", "num_layers", "seed", "num_ode_steps", "distill_noise_draws", "transition_residual",
+    "likelihood_fourier_features",
+)
 
 
 @dataclasses.dataclass
 class TrainingConfig:
-    """Hyperparameters of VOiLA training (defaults: ~3-4 minutes on a 2-core CPU for FloorPositioning).
+    """Hyperparameters of VOiLA training (defaults: ~5 minutes on a 2-core CPU for FloorPositioning).
 
     The paper gives no training hyperparameters; :meth:`large` is the networks' default
     width (256) with ten times the steps, for a GPU.
@@ -26,15 +29,27 @@ class TrainingConfig:
 
     diffusion_steps: int = 4000
     distill_steps: int = 3000
-    likelihood_steps: int = 3000
+    likelihood_steps: int = 9000
     batch_size: int = 256
     #: in-batch InfoNCE scores an N x N matrix: cost grows ~N^2 (256 is ~20x slower than 64 on CPU)
     likelihood_batch_size: int = 64
+    #: likelihood minibatches are clusters of this many nearest neighbours in observation
+    #: (hard negatives: the states that explain alike observations; data.NeighbourhoodSampler);
+    #: 1 samples uniformly
+    likelihood_cluster_size: int = 8
+    #: candidates the clusters are picked from
+    likelihood_neighbour_pool: int = 4096
+    #: random Fourier features of the likelihood's standardised inputs (0: raw inputs)
+    likelihood_fourier_features: int = 32
     learning_rate: float = 1e-3
     grad_clip: float | None = 1.0
     hidden_dim: int = 128
     num_layers: int = 3
     num_ode_steps: int = 32
+    #: f_T learns the step ``s' - s`` instead of ``s'``: standardised, a step's scale is a
+    #: fraction of the state's range, so the same relative error is that much smaller in
+    #: state units (FloorPositioning: 1.2 cm -> see docs/results.md)
+    transition_residual: bool = True
     #: teacher ODE samples precomputed per transition for distillation (0: run the ODE every step)
     distill_noise_draws: int = 1
     checkpoint_every: int = 500
@@ -57,7 +72,8 @@ class TrainingConfig:
         for field in ("diffusion_steps", "distill_steps", "likelihood_steps"):
             if int(getattr(self, field)) < 0:
                 raise ValueError(f"{field} must be >= 0, got {getattr(self, field)}")
-        for field in ("batch_size", "hidden_dim", "num_layers", "num_ode_steps", "checkpoint_every", "log_every"):
+        for field in ("batch_size", "hidden_dim", "num_layers", "num_ode_steps", "checkpoint_every", "log_every",
+                      "likelihood_cluster_size", "likelihood_neighbour_pool"):
             if int(getattr(self, field)) < 1:
                 raise ValueError(f"{field} must be >= 1, got {getattr(self, field)}")
         if self.likelihood_batch_size < 2:
@@ -80,7 +96,9 @@ def build_networks(state_dim: int, observation_dim: int, num_actions: int, confi
         "observation_denoiser": (Denoiser, dict(sample_dim=observation_dim, cond_dim=state_dim)),
         "transition_generator": (Generator, dict(sample_dim=state_dim, cond_dim=state_dim)),
         "observation_generator": (Generator, dict(sample_dim=observation_dim, cond_dim=state_dim)),
-        "likelihood": (LikelihoodModel, dict(state_dim=state_dim, obs_dim=observation_dim)),
+        "likelihood": (LikelihoodModel, dict(state_dim=state_dim, obs_dim=observation_dim,
+                                             **({"fourier_features": config.likelihood_fourier_features}
+                                                if config.likelihood_fourier_features else {}))),
     }
     out = {}
     for name, (cls, kwargs) in specs.items():

@@ -1,7 +1,8 @@
 """One training stage of VOiLA: its losses, its minibatch buffer and its checkpointed loop.
 
 The loop samples minibatches from a :class:`~torchrl.data.TensorDictReplayBuffer`
-(``RandomSampler`` with the stage's own ``torch.Generator``), sums the stage's ``loss_*``
+(``RandomSampler``, or for the likelihood a
+:class:`~torchrl_voila.data.NeighbourhoodSampler`, with the stage's own ``torch.Generator``), sums the stage's ``loss_*``
 entries, steps Adam, logs metrics, and every ``checkpoint_every`` steps (and at the end)
 writes networks, optimizer, step and RNG states atomically, so a resumed stage continues
 exactly where the uninterrupted one would be.
@@ -18,6 +19,7 @@ from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
 from tqdm.auto import tqdm
 
+from torchrl_voila.data.samplers import NeighbourhoodSampler
 from torchrl_voila.trainers.checkpoint import (
     CheckpointError,
     capture_rng_state,
@@ -29,10 +31,10 @@ from torchrl_voila.trainers.config import STAGE_NETWORKS, STAGES, TrainingConfig
 __all__ = ["train_stage", "fit_normalization", "restore_networks"]
 
 
-def _replay_buffer(data: TensorDict, batch_size: int, generator: torch.Generator) -> TensorDictReplayBuffer:
+def _replay_buffer(data: TensorDict, batch_size: int, generator: torch.Generator, sampler=None) -> TensorDictReplayBuffer:
     buffer = TensorDictReplayBuffer(
         storage=LazyTensorStorage(data.batch_size[0], device=data.device),
-        sampler=RandomSampler(),
+        sampler=RandomSampler() if sampler is None else sampler,
         batch_size=batch_size,
         generator=generator,
     )
@@ -57,7 +59,7 @@ def _stage_losses(stage: str, nets: dict, teachers: dict, config: TrainingConfig
 
     if stage == "diffusion":
         transition = DiffusionLoss(nets["transition_denoiser"], generator=loss_rng)
-        transition.set_keys(sample="next_state", cond="state", action="action")
+        transition.set_keys(sample="transition_target", cond="state", action="action")
         observation = DiffusionLoss(nets["observation_denoiser"], generator=loss_rng)
         observation.set_keys(sample="observation", cond="next_state", action="action")
         return {"transition": transition, "observation": observation}
@@ -123,7 +125,12 @@ def train_stage(
         data = _distillation_set(data, losses, config, progress)
     precompute_time = time.perf_counter() - precompute_start
     batch_size = config.likelihood_batch_size if stage == "likelihood" else config.batch_size
-    buffer = _replay_buffer(data, batch_size, sample_rng)
+    sampler = None
+    if stage == "likelihood" and config.likelihood_cluster_size > 1:
+        sampler = NeighbourhoodSampler(
+            "observation", cluster_size=config.likelihood_cluster_size, pool_size=config.likelihood_neighbour_pool
+        )
+    buffer = _replay_buffer(data, batch_size, sample_rng, sampler)
     parameters = [p for net in trained.values() for p in net.parameters()]
     optimizer = torch.optim.Adam(parameters, lr=config.learning_rate)
     generators = {"sampler": sample_rng, "loss": loss_rng}
@@ -216,7 +223,7 @@ def restore_networks(nets: dict, checkpoint: dict, stage: str) -> None:
 
 def fit_normalization(nets: dict, data: TensorDict, stage: str) -> None:
     if stage == "diffusion":
-        nets["transition_denoiser"].fit_normalization(data["next_state"], data["state"])
+        nets["transition_denoiser"].fit_normalization(data["transition_target"], data["state"])
         nets["observation_denoiser"].fit_normalization(data["observation"], data["next_state"])
     elif stage == "distill":  # the student works in its teacher's standardised space
         nets["transition_generator"].copy_normalization(nets["transition_denoiser"])

@@ -182,6 +182,8 @@ def _run_stages(data_dir, run, manifest, task_model, stage, config, resume, prog
     state_codec, observation_codec = SpecCodec(task_model.state_spec), SpecCodec(task_model.observation_spec)
     torch.manual_seed(config.seed)
     data = flatten_transitions(load_transitions(data_dir)[:], state_codec, observation_codec).to(device)
+    # What f_T's diffusion model samples: the step s' - s, or s' itself.
+    data["transition_target"] = data["next_state"] - data["state"] if config.transition_residual else data["next_state"]
     built = build_networks(state_codec.dim, observation_codec.dim, task_model.num_actions, config)
     nets = {name: net for name, (net, _) in built.items()}
     network_kwargs = {name: kwargs for name, (_, kwargs) in built.items()}
@@ -243,6 +245,7 @@ def _run_stages(data_dir, run, manifest, task_model, stage, config, resume, prog
             nets["likelihood"],
             network_kwargs={k: network_kwargs[k] for k in ("transition_generator", "observation_generator", "likelihood")},
             problem={"name": manifest["problem"], "kwargs": manifest["problem_kwargs"]},
+            transition_residual=config.transition_residual,
             device=device,
         )
         model.save(run.dir / "learned_model.pt")
