@@ -29,8 +29,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     for stage in ("diffusion", "distill", "likelihood"):
         parser.add_argument(f"--{stage}-steps", type=int, default=None,
                             help=f"steps of the {stage} stage (default {getattr(defaults, f'{stage}_steps')})")
-    for field, kind in (("batch_size", int), ("likelihood_batch_size", int),
-                        ("likelihood_cluster_size", int), ("likelihood_fourier_features", int), ("likelihood_neighbour_pool", int), ("learning_rate", float),
+    for field, kind in (("batch_size", int), ("likelihood_batch_size", int), ("likelihood_cluster_size", int),
+                        ("likelihood_neighbour_pool", int), ("likelihood_fourier_features", int),
+                        ("learning_rate", float),
                         ("hidden_dim", int), ("num_layers", int), ("num_ode_steps", int),
                         ("distill_noise_draws", int), ("checkpoint_every", int), ("log_every", int),
                         ("seed", int)):

@@ -1,7 +1,7 @@
 """Replay-buffer samplers for contrastive training.
 
-:class:`NeighbourhoodSampler` mixes uniform minibatches with minibatches of nearest neighbours
-in one entry (by default the observation). In-batch InfoNCE scores every state of a batch
+:class:`NeighbourhoodSampler` builds each minibatch from clusters: random anchors, each with
+its nearest neighbours in one entry (by default the observation). In-batch InfoNCE scores every state of a batch
 against every observation of the batch; with uniform batches and a sharp sensor, two states
 that could both have produced the same observation almost never meet in one batch, so the
 loss never compares them, and the likelihood's offset between them (``l(s_A, o) - l(s_B, o)``
@@ -9,7 +9,8 @@ for a state ``s_A`` on one floor of FloorPositioning and its mirror image ``s_B`
 other) stays whatever the network's initialisation and extrapolation make it. A particle
 filter multiplies that spurious evidence step after step. A cluster of tuples whose
 observations are close holds the states that explain them alike, so the loss must rank them
-by how well they explain each observation, exactly the comparison the filter makes. Nothing in it is task specific: neighbours are found in the standardised entry.
+by how well they explain each observation, exactly the comparison the filter makes. Nothing
+in it is task specific: neighbours are found in the standardised entry.
 """
 from __future__ import annotations
 
