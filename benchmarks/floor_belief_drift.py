@@ -21,7 +21,6 @@ absolute log-odds (the true model's figure is the resampling noise).
 from __future__ import annotations
 
 import argparse
-import json
 
 import torch
 from tensordict import TensorDict

@@ -97,8 +97,7 @@ def build_networks(state_dim: int, observation_dim: int, num_actions: int, confi
         "transition_generator": (Generator, dict(sample_dim=state_dim, cond_dim=state_dim)),
         "observation_generator": (Generator, dict(sample_dim=observation_dim, cond_dim=state_dim)),
         "likelihood": (LikelihoodModel, dict(state_dim=state_dim, obs_dim=observation_dim,
-                                             **({"fourier_features": config.likelihood_fourier_features}
-                                                if config.likelihood_fourier_features else {}))),
+                                             fourier_features=config.likelihood_fourier_features)),
     }
     out = {}
     for name, (cls, kwargs) in specs.items():

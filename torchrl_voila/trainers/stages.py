@@ -1,11 +1,11 @@
 """One training stage of VOiLA: its losses, its minibatch buffer and its checkpointed loop.
 
 The loop samples minibatches from a :class:`~torchrl.data.TensorDictReplayBuffer`
-(``RandomSampler``, or for the likelihood a
-:class:`~torchrl_voila.data.NeighbourhoodSampler`, with the stage's own ``torch.Generator``), sums the stage's ``loss_*``
-entries, steps Adam, logs metrics, and every ``checkpoint_every`` steps (and at the end)
-writes networks, optimizer, step and RNG states atomically, so a resumed stage continues
-exactly where the uninterrupted one would be.
+(``RandomSampler``, or for the likelihood a :class:`~torchrl_voila.data.NeighbourhoodSampler`,
+with the stage's own ``torch.Generator``), sums the stage's ``loss_*`` entries, steps Adam,
+logs metrics, and every ``checkpoint_every`` steps (and at the end) writes networks,
+optimizer, step and RNG states atomically, so a resumed stage continues exactly where the
+uninterrupted one would be.
 """
 from __future__ import annotations
 
@@ -125,8 +125,8 @@ def train_stage(
         data = _distillation_set(data, losses, config, progress)
     precompute_time = time.perf_counter() - precompute_start
     batch_size = config.likelihood_batch_size if stage == "likelihood" else config.batch_size
-    sampler = None
-    if stage == "likelihood" and config.likelihood_cluster_size > 1:
+    sampler = None  # RandomSampler
+    if stage == "likelihood":  # its cluster_size=1 samples uniformly too
         sampler = NeighbourhoodSampler(
             "observation", cluster_size=config.likelihood_cluster_size, pool_size=config.likelihood_neighbour_pool
         )
