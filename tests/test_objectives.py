@@ -171,7 +171,7 @@ class _OracleDenoiser(Denoiser):
         super().__init__(1, 1, 1, hidden_dim=4)
         self.x0 = x0
 
-    def predict_velocity(self, x_t, t, normalized_cond, action):
+    def predict_velocity(self, x_t, t, encoded_cond, action):
         schedule = NoiseSchedule()
         alpha, sigma = schedule.alpha(t)[:, None], schedule.sigma(t)[:, None]
         return (alpha * x_t - self.x0) / sigma  # from x0_hat = alpha x_t - sigma v = x0
@@ -502,3 +502,48 @@ def test_likelihood_fourier_features_keep_the_pairwise_contract_and_travel_in_th
     assert not any("frequencies" in key for key in LikelihoodModel(2, 3, 4, hidden_dim=16).state_dict())
     with pytest.raises(ValueError, match="fourier_features"):
         LikelihoodModel(2, 3, 4, fourier_features=-1)
+
+
+@pytest.mark.parametrize("cls", [Denoiser, Generator])
+def test_sampler_condition_fourier_features_widen_the_first_layer_and_travel_in_the_state_dict(cls):
+    torch.manual_seed(0)
+    net = cls(2, 3, 4, hidden_dim=16, cond_fourier_features=8)
+    assert net.net.cond_dim == 3 + 2 * 8 and net.cond_frequencies.shape == (3, 8)
+    cond, action, x, t = torch.randn(5, 3), torch.randint(4, (5,)), torch.randn(5, 2), torch.rand(5)
+    out = net(x, t, cond, action) if cls is Denoiser else net(cond, action, x)
+    copy = cls(2, 3, 4, hidden_dim=16, cond_fourier_features=8)
+    copy.load_state_dict(net.state_dict())
+    torch.testing.assert_close(copy(x, t, cond, action) if cls is Denoiser else copy(cond, action, x), out)
+    assert not any("frequencies" in key for key in cls(2, 3, 4, hidden_dim=16).state_dict())
+    with pytest.raises(ValueError, match="cond_fourier_features"):
+        cls(2, 3, 4, cond_fourier_features=-1)
+
+
+def _band_error(cond_fourier_features: int) -> float:
+    """Fit a Generator to a move that a wall blocks in a 3 %-wide band of its condition."""
+    g = torch.Generator().manual_seed(0)
+    torch.manual_seed(0)
+    cond = torch.rand(4096, 1, generator=g)
+    band = (cond - 0.5).abs() < 0.015
+    target = torch.where(band, 0.0, 1.0)
+    net = Generator(1, 1, 1, hidden_dim=32, num_layers=2, cond_fourier_features=cond_fourier_features)
+    net.fit_normalization(target, cond)
+    optimizer = torch.optim.Adam(net.parameters(), lr=3e-3)
+    action, noise = torch.zeros(256, dtype=torch.long), torch.zeros(256, 1)
+    for _ in range(600):
+        idx = torch.randint(4096, (256,), generator=g)
+        loss = (net(cond[idx], action, noise) - target[idx]).pow(2).mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    with torch.no_grad():
+        pred = net(cond, torch.zeros(4096, dtype=torch.long), torch.zeros(4096, 1))
+    return float((pred - target)[band].abs().mean())
+
+
+def test_condition_fourier_features_resolve_a_wall_that_a_plain_mlp_blurs():
+    # Why the samplers have them: near a wall f_T is a step function of the state. Measured:
+    # mean error inside the band 0.57 without, 0.08 with 16 features.
+    plain, fourier = _band_error(0), _band_error(16)
+    assert plain > 0.4
+    assert fourier < 0.25 and fourier < 0.4 * plain

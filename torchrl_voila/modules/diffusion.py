@@ -104,13 +104,13 @@ def ode_sample(
     schedule = NoiseSchedule() if schedule is None else schedule
     batch = denoiser.check_inputs(cond, action)
     _check_features("ode_sample", "noise", noise, batch, denoiser.sample_dim)
-    normalized_cond = denoiser._normalize_cond(cond)
+    encoded_cond = denoiser._encode_cond(cond)
     times = torch.linspace(1.0, 0.0, int(num_steps) + 1, device=noise.device, dtype=noise.dtype)
     x = noise
     for step in range(int(num_steps)):  # a loop over ODE steps; everything inside is batched
         t = times[step].expand(batch)
         t_next = times[step + 1].expand(batch)
-        v_hat = denoiser.predict_velocity(x, t, normalized_cond, action)
+        v_hat = denoiser.predict_velocity(x, t, encoded_cond, action)
         x0_hat, eps_hat = schedule.split_velocity(x, v_hat, t)
         x = schedule.add_noise(x0_hat, eps_hat, t_next)
     return denoiser.sample_normalizer.denormalize(x)

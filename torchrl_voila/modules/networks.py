@@ -35,6 +35,8 @@ __all__ = [
     "FeatureNormalizer",
     "Generator",
     "LikelihoodModel",
+    "fourier_encode",
+    "fourier_frequencies",
     "sinusoidal_embedding",
 ]
 
@@ -57,6 +59,40 @@ def sinusoidal_embedding(t: torch.Tensor, dim: int, max_frequency: float = 1000.
     )
     angles = t.unsqueeze(-1) * frequencies
     return torch.cat([torch.sin(angles), torch.cos(angles)], dim=-1)
+
+
+def fourier_frequencies(
+    in_dim: int, features: int, scale: float, generator: torch.Generator | None = None
+) -> torch.Tensor:
+    """Random Fourier frequencies ``[in_dim, features]``, ``N(0, scale^2)``, for :func:`fourier_encode`.
+
+    Networks keep them as fixed buffers (so they travel in the ``state_dict``).
+
+    Examples:
+        >>> fourier_frequencies(2, 8, 5.0, torch.Generator().manual_seed(0)).shape
+        torch.Size([2, 8])
+    """
+    if int(features) != features or features < 1:
+        raise ValueError(f"fourier features must be a positive integer, got {features}")
+    if not scale > 0:
+        raise ValueError(f"fourier scale must be positive, got {scale}")
+    return scale * torch.randn(max(int(in_dim), 1), int(features), generator=generator)
+
+
+def fourier_encode(x: torch.Tensor, frequencies: torch.Tensor) -> torch.Tensor:
+    """``[x, sin(2 pi x B), cos(2 pi x B)]``: ``x`` ``[..., d]`` with ``2 F`` random Fourier features.
+
+    Why: a sensor or a wall makes the learned functions change over a few hundredths of a
+    standard deviation of the (standardised) input; an MLP on raw inputs is biased towards
+    smooth functions and blurs such steps, Fourier features let the first layer see them.
+
+    Examples:
+        >>> b = fourier_frequencies(2, 8, 5.0, torch.Generator().manual_seed(0))
+        >>> fourier_encode(torch.zeros(3, 2), b).shape
+        torch.Size([3, 18])
+    """
+    angle = 2 * math.pi * (x @ frequencies)
+    return torch.cat([x, angle.sin(), angle.cos()], dim=-1)
 
 
 def _check_features(owner: str, name: str, value, batch: torch.Size, dim: int) -> None:
@@ -130,9 +166,24 @@ class _Wrappable(nn.Module):
             raise ValueError(f"{cls.__name__}.as_module needs exactly one out_key, got {out_keys}")
         return TensorDictModule(self, in_keys=in_keys, out_keys=out_keys)
 
-    def _normalize_cond(self, cond):
-        """Standardise ``cond`` with ``self.cond_normalizer`` (``None`` when there is no condition)."""
-        return self.cond_normalizer.normalize(cond) if self.cond_dim else None
+    def _register_cond_features(self, cond_dim: int, fourier_features: int, fourier_scale: float) -> int:
+        """Set up the condition's Fourier features (a fixed buffer); return the first layer's cond width."""
+        if int(fourier_features) != fourier_features or fourier_features < 0:
+            raise ValueError(f"{self.name}: cond_fourier_features must be an integer >= 0, got {fourier_features}")
+        self.cond_fourier_features = int(fourier_features) if cond_dim else 0
+        if self.cond_fourier_features:
+            frequencies = fourier_frequencies(cond_dim, self.cond_fourier_features, fourier_scale,
+                                              torch.Generator().manual_seed(0))
+            self.register_buffer("cond_frequencies", frequencies)
+        return cond_dim + 2 * self.cond_fourier_features
+
+    def _encode_cond(self, cond):
+        """First-layer input of ``cond``: standardised with ``self.cond_normalizer``, then its
+        Fourier features when the network has them (``None`` when there is no condition)."""
+        if not self.cond_dim:
+            return None
+        z = self.cond_normalizer.normalize(cond)
+        return fourier_encode(z, self.cond_frequencies) if self.cond_fourier_features else z
 
     def _check_action(self, action, batch: torch.Size | None = None) -> torch.Size:
         if not isinstance(action, torch.Tensor):
@@ -310,6 +361,8 @@ class Denoiser(_Wrappable):
         num_layers: int = 3,
         *,
         time_embedding_dim: int = 64,
+        cond_fourier_features: int = 0,
+        fourier_scale: float = 5.0,
     ) -> None:
         super().__init__()
         if sample_dim < 1:
@@ -319,7 +372,7 @@ class Denoiser(_Wrappable):
             sample_dim,
             sample_dim,
             num_actions=num_actions,
-            cond_dim=cond_dim,
+            cond_dim=self._register_cond_features(self.cond_dim, cond_fourier_features, fourier_scale),
             hidden_dim=hidden_dim,
             num_layers=num_layers,
             time_embedding_dim=time_embedding_dim,
@@ -345,10 +398,10 @@ class Denoiser(_Wrappable):
             _check_features(self.name, sample_name, sample, batch, self.sample_dim)
         return batch
 
-    def predict_velocity(self, x_t, t, normalized_cond, action) -> torch.Tensor:
-        """``v_hat`` without input checks, ``cond`` already standardised (the sampler's hot loop)."""
+    def predict_velocity(self, x_t, t, encoded_cond, action) -> torch.Tensor:
+        """``v_hat`` without input checks, ``cond`` already encoded by ``_encode_cond`` (the sampler's hot loop)."""
         net = self.net
-        return net.body(net.project_input(x_t) + net.project_condition(normalized_cond, action, t))
+        return net.body(net.project_input(x_t) + net.project_condition(encoded_cond, action, t))
 
     def forward(self, x_t, t, cond, action) -> torch.Tensor:
         batch = self.check_inputs(cond, action, x_t, sample_name="x_t")
@@ -356,7 +409,7 @@ class Denoiser(_Wrappable):
             raise POMDPInputError(
                 f"Denoiser: t must be a float tensor of shape {tuple(batch)} (diffusion time in [0, 1])"
             )
-        return self.predict_velocity(x_t, t, self._normalize_cond(cond), action)
+        return self.predict_velocity(x_t, t, self._encode_cond(cond), action)
 
 
 class Generator(_Wrappable):
@@ -384,13 +437,17 @@ class Generator(_Wrappable):
         num_actions: int,
         hidden_dim: int = 256,
         num_layers: int = 3,
+        *,
+        cond_fourier_features: int = 0,
+        fourier_scale: float = 5.0,
     ) -> None:
         super().__init__()
         if sample_dim < 1:
             raise ValueError(f"Generator: sample_dim must be >= 1, got {sample_dim}")
         self.sample_dim, self.cond_dim, self.num_actions = int(sample_dim), int(cond_dim), int(num_actions)
         self.net = ConditionalMLP(
-            sample_dim, sample_dim, num_actions=num_actions, cond_dim=cond_dim,
+            sample_dim, sample_dim, num_actions=num_actions,
+            cond_dim=self._register_cond_features(self.cond_dim, cond_fourier_features, fourier_scale),
             hidden_dim=hidden_dim, num_layers=num_layers,
         )
         self.net.check_input_values = False
@@ -419,7 +476,7 @@ class Generator(_Wrappable):
         _check_features(self.name, "noise", noise, batch, self.sample_dim)
         z = self.net.body(
             self.net.project_input(noise)
-            + self.net.project_condition(self._normalize_cond(cond), action)
+            + self.net.project_condition(self._encode_cond(cond), action)
         )
         return self.sample_normalizer.denormalize(z)
 
@@ -470,9 +527,9 @@ class LikelihoodModel(_Wrappable):
         if self.fourier_features:
             gen = torch.Generator().manual_seed(0)
             self.register_buffer("state_frequencies",
-                                 fourier_scale * torch.randn(max(self.state_dim, 1), self.fourier_features, generator=gen))
+                                 fourier_frequencies(self.state_dim, self.fourier_features, fourier_scale, gen))
             self.register_buffer("observation_frequencies",
-                                 fourier_scale * torch.randn(self.obs_dim, self.fourier_features, generator=gen))
+                                 fourier_frequencies(self.obs_dim, self.fourier_features, fourier_scale, gen))
         self.net.check_input_values = False
         self.state_normalizer = FeatureNormalizer(state_dim)
         self.observation_normalizer = FeatureNormalizer(obs_dim)
@@ -495,10 +552,7 @@ class LikelihoodModel(_Wrappable):
         return batch
 
     def _features(self, x: torch.Tensor, name: str) -> torch.Tensor:
-        if not self.fourier_features:
-            return x
-        angle = 2 * math.pi * (x @ getattr(self, name))
-        return torch.cat([x, angle.sin(), angle.cos()], dim=-1)
+        return fourier_encode(x, getattr(self, name)) if self.fourier_features else x
 
     def _state_part(self, next_state, action):
         state = self.state_normalizer.normalize(next_state) if self.state_dim else None

@@ -82,7 +82,7 @@ class DiffusionLoss(_VOiLALoss):
         eps = draw_normal(x0.shape, self.rng, x0)
         x_t = self.schedule.add_noise(x0, eps, t)
         target = self.schedule.velocity(x0, eps, t)
-        v_hat = self.denoiser.predict_velocity(x_t, t, self.denoiser._normalize_cond(cond), action)
+        v_hat = self.denoiser.predict_velocity(x_t, t, self.denoiser._encode_cond(cond), action)
         per_sample = (v_hat - target).pow(2).mean(-1)
         loss = self._reduce_loss(per_sample, tensordict)
         return TensorDict({self.loss_key: loss}, batch_size=[])
