@@ -16,6 +16,7 @@ from torchrl_voila.trainers.checkpoint import (
     restore_rng_state,
     save_checkpoint,
 )
+from torchrl_voila.trainers.stages import learning_rate_at
 from torchrl_voila.trainers.training import STAGE_NETWORKS, STAGES, TrainingConfig, train_voila
 
 TINY = TrainingConfig(
@@ -134,6 +135,23 @@ def test_trained_stages_are_skipped_and_longer_runs_continue(data_dir, tmp_path)
     train_voila(data_dir, run, stage="likelihood", config=TINY, resume=False,
                 on_step=lambda s, k, m: calls.append((s, k)), **QUIET)
     assert calls[-1] == ("likelihood", 4) and calls[2] == ("likelihood", 1)
+
+
+def test_cosine_learning_rate_ends_every_stage_at_its_final_fraction(data_dir, tmp_path):
+    run = tmp_path / "run"
+    train_voila(data_dir, run, config=TINY, **QUIET)
+    for stage in STAGES:
+        state = load_checkpoint(run / "checkpoints" / f"{stage}.pt", kind="stage")
+        steps = TINY.steps(stage)
+        assert state["optimizer"]["param_groups"][0]["lr"] == pytest.approx(learning_rate_at(TINY, steps - 1, steps))
+    assert learning_rate_at(TINY, 0, 10) == TINY.learning_rate
+    assert learning_rate_at(TINY, 10, 10) == pytest.approx(TINY.learning_rate * TINY.lr_final_fraction)
+    assert learning_rate_at(TINY, 5, 10) == pytest.approx(TINY.learning_rate * (1 + TINY.lr_final_fraction) / 2)
+    assert learning_rate_at(dataclasses.replace(TINY, lr_schedule="constant"), 9, 10) == TINY.learning_rate
+    with pytest.raises(ValueError, match="lr_schedule"):
+        dataclasses.replace(TINY, lr_schedule="linear").validate()
+    with pytest.raises(ValueError, match="lr_final_fraction"):
+        dataclasses.replace(TINY, lr_final_fraction=1.5).validate()
 
 
 @pytest.mark.parametrize("damage", ["truncate", "garbage"])

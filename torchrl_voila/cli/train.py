@@ -25,13 +25,15 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="run folder (checkpoints, logs, learned_model.pt)")
     parser.add_argument("--stage", default="all", choices=_STAGE_CHOICES)
     parser.add_argument("--steps", type=int, default=None, help="optimizer steps of every selected stage")
-    parser.add_argument("--large", action="store_true", help="GPU-scale preset (width 256, 10x steps)")
+    parser.add_argument("--large", action="store_true", help="GPU-scale preset (width 256, larger batches, 4x the steps)")
     for stage in ("diffusion", "distill", "likelihood"):
         parser.add_argument(f"--{stage}-steps", type=int, default=None,
                             help=f"steps of the {stage} stage (default {getattr(defaults, f'{stage}_steps')})")
     for field, kind in (("batch_size", int), ("likelihood_batch_size", int), ("likelihood_cluster_size", int),
                         ("likelihood_neighbour_pool", int), ("likelihood_fourier_features", int),
-                        ("learning_rate", float),
+                        ("likelihood_fourier_scale", float), ("sampler_fourier_features", int),
+                        ("sampler_fourier_scale", float), ("learning_rate", float),
+                        ("lr_schedule", str), ("lr_final_fraction", float),
                         ("hidden_dim", int), ("num_layers", int), ("num_ode_steps", int),
                         ("distill_noise_draws", int), ("checkpoint_every", int), ("log_every", int),
                         ("seed", int)):

@@ -15,20 +15,21 @@ STAGE_NETWORKS = {
 #: Config fields a resumed run must share with the run that wrote its checkpoints.
 ARCHITECTURE_FIELDS = (
     "hidden_dim", "num_layers", "seed", "num_ode_steps", "distill_noise_draws", "transition_residual",
-    "likelihood_fourier_features",
+    "likelihood_fourier_features", "likelihood_fourier_scale", "sampler_fourier_features",
+    "sampler_fourier_scale",
 )
 
 
 @dataclasses.dataclass
 class TrainingConfig:
-    """Hyperparameters of VOiLA training (defaults: ~5 minutes on a 2-core CPU for FloorPositioning).
+    """Hyperparameters of VOiLA training (defaults: ~10 minutes on a 2-core CPU for FloorPositioning).
 
     The paper gives no training hyperparameters; :meth:`large` is the networks' default
-    width (256) with ten times the steps, for a GPU.
+    width (256) with larger batches and more steps, for a GPU.
     """
 
-    diffusion_steps: int = 4000
-    distill_steps: int = 3000
+    diffusion_steps: int = 40_000
+    distill_steps: int = 20_000
     likelihood_steps: int = 9000
     batch_size: int = 256
     #: in-batch InfoNCE scores an N x N matrix: cost grows ~N^2 (256 is ~20x slower than 64 on CPU)
@@ -39,9 +40,20 @@ class TrainingConfig:
     likelihood_cluster_size: int = 8
     #: candidates the clusters are picked from
     likelihood_neighbour_pool: int = 4096
-    #: random Fourier features of the likelihood's standardised inputs (0: raw inputs)
+    #: random Fourier features of the likelihood's standardised inputs (0: raw inputs), and the
+    #: standard deviation of their frequencies (cycles per standard deviation of the input)
     likelihood_fourier_features: int = 32
+    likelihood_fourier_scale: float = 5.0
+    #: random Fourier features of the state that the denoisers and generators are conditioned
+    #: on (0: raw inputs): a wall makes f_T a step function of the state (blocked or moved).
+    #: Low frequencies generalise best to held-out states (FloorPositioning, share of blocked
+    #: moves f_T's teacher gets right: scale 5 -> 0.69, 2.5 -> 0.81, 0.6 -> 0.90; none: 0.77)
+    sampler_fourier_features: int = 32
+    sampler_fourier_scale: float = 0.6
     learning_rate: float = 1e-3
+    #: ``"cosine"`` (decay to ``lr_final_fraction * learning_rate`` over each stage) or ``"constant"``
+    lr_schedule: str = "cosine"
+    lr_final_fraction: float = 0.02
     grad_clip: float | None = 1.0
     hidden_dim: int = 128
     num_layers: int = 3
@@ -51,7 +63,7 @@ class TrainingConfig:
     #: state units (FloorPositioning: 1.2 cm -> see docs/results.md)
     transition_residual: bool = True
     #: teacher ODE samples precomputed per transition for distillation (0: run the ODE every step)
-    distill_noise_draws: int = 1
+    distill_noise_draws: int = 4
     checkpoint_every: int = 500
     log_every: int = 50
     seed: int = 0
@@ -60,7 +72,7 @@ class TrainingConfig:
     @classmethod
     def large(cls, **overrides) -> "TrainingConfig":
         """Wider networks and longer training (GPU scale)."""
-        base = dict(diffusion_steps=40_000, distill_steps=30_000, likelihood_steps=30_000, batch_size=1024,
+        base = dict(diffusion_steps=160_000, distill_steps=80_000, likelihood_steps=30_000, batch_size=1024,
                     likelihood_batch_size=256, hidden_dim=256, distill_noise_draws=8, checkpoint_every=2000)
         base.update(overrides)
         return cls(**base)
@@ -80,6 +92,15 @@ class TrainingConfig:
             raise ValueError(f"likelihood_batch_size must be >= 2 (in-batch negatives), got {self.likelihood_batch_size}")
         if self.distill_noise_draws < 0:
             raise ValueError(f"distill_noise_draws must be >= 0, got {self.distill_noise_draws}")
+        if int(self.sampler_fourier_features) < 0 or int(self.likelihood_fourier_features) < 0:
+            raise ValueError("sampler_fourier_features and likelihood_fourier_features must be >= 0")
+        for field in ("sampler_fourier_scale", "likelihood_fourier_scale"):
+            if not getattr(self, field) > 0:
+                raise ValueError(f"{field} must be positive, got {getattr(self, field)}")
+        if self.lr_schedule not in ("cosine", "constant"):
+            raise ValueError(f"lr_schedule must be 'cosine' or 'constant', got {self.lr_schedule!r}")
+        if not 0.0 <= self.lr_final_fraction <= 1.0:
+            raise ValueError(f"lr_final_fraction must be in [0, 1], got {self.lr_final_fraction}")
         if not self.learning_rate > 0:
             raise ValueError(f"learning_rate must be positive, got {self.learning_rate}")
         return self
@@ -91,13 +112,16 @@ def build_networks(state_dim: int, observation_dim: int, num_actions: int, confi
     from torchrl_voila.modules.networks import Denoiser, Generator, LikelihoodModel
 
     width = dict(hidden_dim=config.hidden_dim, num_layers=config.num_layers)
+    sampler = dict(cond_dim=state_dim, cond_fourier_features=config.sampler_fourier_features,
+                   fourier_scale=config.sampler_fourier_scale)
     specs = {
-        "transition_denoiser": (Denoiser, dict(sample_dim=state_dim, cond_dim=state_dim)),
-        "observation_denoiser": (Denoiser, dict(sample_dim=observation_dim, cond_dim=state_dim)),
-        "transition_generator": (Generator, dict(sample_dim=state_dim, cond_dim=state_dim)),
-        "observation_generator": (Generator, dict(sample_dim=observation_dim, cond_dim=state_dim)),
+        "transition_denoiser": (Denoiser, dict(sample_dim=state_dim, **sampler)),
+        "observation_denoiser": (Denoiser, dict(sample_dim=observation_dim, **sampler)),
+        "transition_generator": (Generator, dict(sample_dim=state_dim, **sampler)),
+        "observation_generator": (Generator, dict(sample_dim=observation_dim, **sampler)),
         "likelihood": (LikelihoodModel, dict(state_dim=state_dim, obs_dim=observation_dim,
-                                             fourier_features=config.likelihood_fourier_features)),
+                                             fourier_features=config.likelihood_fourier_features,
+                                             fourier_scale=config.likelihood_fourier_scale)),
     }
     out = {}
     for name, (cls, kwargs) in specs.items():

@@ -10,6 +10,7 @@ uninterrupted one would be.
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from pathlib import Path
 from typing import Callable
@@ -163,6 +164,7 @@ def train_stage(
     bar = tqdm(total=total_steps, initial=step, desc=f"train {stage}", disable=not progress, dynamic_ncols=True)
     try:
         while step < total_steps:
+            set_learning_rate(optimizer, config, step, total_steps)
             batch = buffer.sample()
             outputs = {name: loss(batch) for name, loss in losses.items()}
             total = sum(out[loss.loss_key] for out, loss in zip(outputs.values(), losses.values()))
@@ -202,6 +204,32 @@ def train_stage(
         "teacher_precompute_s": round(precompute_time, 3) if stage == "distill" else None,
         "metrics": metrics,
     }
+
+
+def learning_rate_at(config: TrainingConfig, step: int, total_steps: int) -> float:
+    """The learning rate of optimizer step ``step`` of ``total_steps`` under ``config.lr_schedule``.
+
+    ``"cosine"`` decays from ``learning_rate`` to ``lr_final_fraction`` of it over the stage: the
+    late small steps are what resolve the sharp parts of the learned functions (a wall blocks
+    a move or not), which a constant rate keeps jumping over. A function of the step alone, so
+    a resumed stage continues on the same curve.
+
+    Examples:
+        >>> config = TrainingConfig(learning_rate=1e-3, lr_final_fraction=0.0)
+        >>> learning_rate_at(config, 0, 100), learning_rate_at(config, 100, 100)
+        (0.001, 0.0)
+    """
+    if config.lr_schedule == "constant" or total_steps <= 0:
+        return config.learning_rate
+    progress = min(max(step / total_steps, 0.0), 1.0)
+    final = config.lr_final_fraction
+    return config.learning_rate * (final + (1.0 - final) * 0.5 * (1.0 + math.cos(math.pi * progress)))
+
+
+def set_learning_rate(optimizer: torch.optim.Optimizer, config: TrainingConfig, step: int, total_steps: int) -> None:
+    lr = learning_rate_at(config, step, total_steps)
+    for group in optimizer.param_groups:
+        group["lr"] = lr
 
 
 # ---------------------------------------------------------------------------- weights and statistics
