@@ -11,6 +11,11 @@ the same random policy as ``voila collect``, then reports:
   (with its action), the recorded ``s'_j`` against the other candidates' states ``s'_i``.
   AUC = P(l(s'_j, a_j, o_j) > l(s'_i, a_j, o_j)), and top-1 = how often the recorded state
   scores highest, for the learned ``l`` and for the exact ``observation_log_prob``;
+* stalled moves: held-out transitions whose state did not change although the action is not
+  a no-op (an action that never moves anything in the data); for FloorPositioning, moves a
+  wall blocked. Reports how often ``f_T`` also leaves such states put (recall: a learned
+  model that walks through walls keeps the planner pushing against them) and how often it
+  stalls a move that really happened;
 * spurious evidence: over the (state, other state, observation) triples that the exact
   likelihood can hardly tell apart (log-ratio under 1 nat), the mean error of the learned
   log-ratio. The filter multiplies these ratios step after step, so a few nats per step
@@ -72,6 +77,31 @@ def spurious_evidence(learned: torch.Tensor, exact: torch.Tensor, threshold: flo
     return float((learned_ratio - exact_ratio).abs()[hard].mean()), count
 
 
+def stalled_moves(state, next_state, learned_next, action) -> dict:
+    """Recall and false-stall rate of ``f_T`` on transitions where the state stayed put.
+
+    All arguments are flat state vectors ``[N, D]`` (and actions ``[N]``). A learned step
+    counts as stalled when shorter than a fifth of the median true step.
+    """
+    true_step = (next_state - state).norm(dim=-1)
+    learned_step = (learned_next - state).norm(dim=-1)
+    stalled = true_step == 0
+    no_op = torch.zeros_like(stalled)
+    for a in action.unique():
+        of_a = action == a
+        no_op |= of_a & bool(stalled[of_a].all())
+    moved = ~stalled
+    if not moved.any():
+        return {"stalled_moves": 0, "stalled_recall_learned": float("nan"), "false_stall_rate_learned": float("nan")}
+    learned_stalled = learned_step < 0.2 * true_step[moved].median()
+    blocked = stalled & ~no_op
+    return {
+        "stalled_moves": int(blocked.sum()),
+        "stalled_recall_learned": float(learned_stalled[blocked].float().mean()) if blocked.any() else float("nan"),
+        "false_stall_rate_learned": float(learned_stalled[moved].float().mean()),
+    }
+
+
 def evaluate_accuracy(model: LearnedPOMDPModel, data, *, candidates: int, seed: int) -> dict:
     """The figures of the module docstring for ``model`` on the held-out ``data``."""
     task = model.task_model
@@ -101,12 +131,15 @@ def evaluate_accuracy(model: LearnedPOMDPModel, data, *, candidates: int, seed: 
     learned_auc, learned_top1 = ranking(learned_scores)
     exact_auc, exact_top1 = ranking(exact_scores)
     spurious, num_hard = spurious_evidence(learned_scores, exact_scores)
+    encode = model.state_codec.encode
+    stalled = stalled_moves(encode(data["state"]), encode(next_state), encode(learned_next["state"]), action)
     return {
         "held_out_transitions": n,
         "transition_error_mean": float(state_error.mean()),
         "transition_error_median": float(state_error.median()),
         "transition_error_p95": float(state_error.quantile(0.95)),
         "true_dynamics_deterministic": deterministic,
+        **stalled,
         "observation_abs_error_learned": float(learned_obs_error.mean()),
         "observation_abs_error_true_model": float(true_obs_error.mean()),
         "likelihood_candidates": m,

@@ -172,6 +172,72 @@ def test_bad_construction_is_rejected():
         LearnedPOMDPModel(tiny_model(), *nets)
 
 
+class _PeakedLikelihood(torch.nn.Module):
+    """``l(s', a, o) = -|s' - o[:2]|^2 / (2 sigma^2)``: a known target for the Metropolis move."""
+
+    def __init__(self, sigma: float) -> None:
+        super().__init__()
+        self.sigma = sigma
+
+    def forward(self, state, action, observation):
+        return -(state - observation[..., :2]).square().sum(-1) / (2 * self.sigma**2)
+
+
+def _peaked_model(scale: float, sigma: float = 0.03) -> LearnedPOMDPModel:
+    torch.manual_seed(0)
+    return LearnedPOMDPModel(FloorPositioning(seed=0), Generator(**KWARGS["transition_generator"]),
+                             Generator(**KWARGS["observation_generator"]), _PeakedLikelihood(sigma),
+                             rejuvenation_scale=scale)
+
+
+def test_rejuvenation_spreads_a_collapsed_belief_and_keeps_the_likelihood_invariant():
+    centre = torch.tensor([1.0, 0.25])
+    observation = torch.cat([centre, torch.zeros(2)]).unsqueeze(0)  # the likelihood's peak
+    action = torch.tensor([8])
+    gen = torch.Generator().manual_seed(0)
+    # Particles drawn from exp(l) stay distributed as exp(l) (a Metropolis move with a flat prior).
+    model = _peaked_model(scale=0.02)  # untrained normalisers: std 1, so 2 cm moves
+    start = centre + 0.03 * torch.randn(1, 20000, 2, generator=gen)
+    belief = TensorDict({"state": {"position": start}}, [1, 20000])
+    for _ in range(20):
+        belief = model.rejuvenate(belief, action, observation, generator=gen)
+    position = belief["state", "position"][0]
+    assert (position - centre).mean(0).abs().max() < 0.002
+    assert torch.allclose(position.std(0), torch.full((2,), 0.03), rtol=0.06)
+    # A belief collapsed onto one point 5 cm from the peak spreads out and moves towards it.
+    collapsed = TensorDict({"state": {"position": (centre + torch.tensor([0.05, 0.0])).expand(1, 4000, 2).clone()}},
+                           [1, 4000])
+    once = model.rejuvenate(collapsed, action, observation, generator=gen)["state", "position"][0]
+    assert once.unique(dim=0).shape[0] > 1000
+    spread = collapsed
+    for _ in range(30):
+        spread = model.rejuvenate(spread, action, observation, generator=gen)
+    assert (spread["state", "position"][0] - centre).norm(dim=-1).mean() < 0.045
+    # scale 0 leaves the belief alone; negative scales are refused
+    off = _peaked_model(scale=0.0)
+    assert torch.equal(off.rejuvenate(collapsed, action, observation)["state", "position"],
+                       collapsed["state", "position"])
+    with pytest.raises(ValueError, match="rejuvenation_scale"):
+        _peaked_model(scale=-0.1)
+
+
+def test_rejuvenation_never_moves_a_particle_into_a_terminal_state(tmp_path):
+    model = tiny_model(rejuvenation_scale=0.06)
+    model.likelihood = _PeakedLikelihood(10.0)  # nearly flat: almost every proposal is accepted
+    near_goal = torch.tensor([1.88, 0.25])  # 12 cm from the bottom floor's goal centre (radius 10 cm)
+    belief = TensorDict({"state": {"position": near_goal.expand(1, 4000, 2).clone()}}, [1, 4000])
+    observation = torch.zeros(1, 4)
+    out = model.rejuvenate(belief, torch.tensor([0]), observation, generator=torch.Generator().manual_seed(0))
+    position = out["state", "position"][0]
+    in_goal = (position - torch.tensor([2.0, 0.25])).norm(dim=-1) <= 0.1
+    assert not in_goal.any() and (position != near_goal).any(-1).float().mean() > 0.5
+    # the scale travels with the saved model and can be overridden when loading
+    model = tiny_model(rejuvenation_scale=0.05)
+    model.save(tmp_path / "m.pt")
+    assert LearnedPOMDPModel.load(tmp_path / "m.pt").rejuvenation_scale == 0.05
+    assert LearnedPOMDPModel.load(tmp_path / "m.pt", rejuvenation_scale=0.0).rejuvenation_scale == 0.0
+
+
 def test_vopp_plans_with_the_learned_model():
     planners = pytest.importorskip("torchrl_voila.planners")
     if not hasattr(planners, "VOPPPlanner"):
@@ -233,6 +299,27 @@ def test_accuracy_benchmark_ranks_with_the_exact_likelihood_and_runs_end_to_end(
     assert figures["likelihood_auc_exact"] > 0.95
     assert 0.0 <= figures["likelihood_auc_learned"] <= 1.0 and figures["transition_error_mean"] > 0
     assert figures["hard_pairs"] >= 0
+
+
+def test_stalled_moves_counts_blocked_moves_and_ignores_no_op_actions():
+    stalled_moves = _benchmark_script().stalled_moves
+    # FloorPositioning: moving south from just above the middle wall is blocked; STAY never moves.
+    task = FloorPositioning(seed=0)
+    position = torch.tensor([[1.0, 0.52], [1.0, 0.52], [1.0, 0.8], [1.0, 0.8], [1.0, 0.8], [1.0, 0.8]])
+    action = torch.tensor([6, 6, 0, 8, 8, 6])  # south (blocked), south (blocked), east, stay, stay, south
+    step = task.step(TensorDict({"state": {"position": position}, "action": action}, [6]))
+    true_next = step["next", "state", "position"]
+    assert torch.equal(true_next[:2], position[:2]) and true_next[2, 0] > 1.0
+    walks_through = true_next.clone()
+    walks_through[:2, 1] -= 0.05  # a learned f_T that ignores the wall
+    out = stalled_moves(position, true_next, walks_through, action)
+    assert out == {"stalled_moves": 2, "stalled_recall_learned": 0.0, "false_stall_rate_learned": 0.0}
+    half = true_next.clone()
+    half[0, 1] -= 0.05
+    out = stalled_moves(position, true_next, half, action)
+    assert out["stalled_recall_learned"] == 0.5 and out["false_stall_rate_learned"] == 0.0
+    frozen = position.clone()  # a learned f_T that never moves
+    assert stalled_moves(position, true_next, frozen, action)["false_stall_rate_learned"] == 1.0
 
 
 class _FloorBiasedLikelihood(FloorPositioning):

@@ -26,6 +26,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--budget", type=float, default=0.1, help="planning time per step in seconds (paper: 1.0)")
     parser.add_argument("--num-simulations", type=int, default=None, help="VOPP simulations per iteration")
     parser.add_argument("--num-particles", type=int, default=None, help="belief particles")
+    parser.add_argument("--rejuvenation-scale", type=float, default=None,
+                        help="the filter's learned-model roughening, a fraction of each state feature's std "
+                             "(default: the model's, 0.03; 0 turns it off)")
     parser.add_argument("--workers", type=int, default=1, help="episode worker processes")
     parser.add_argument("--seed", type=int, default=0, help="seed of the first episode")
     parser.add_argument("--device", default=None, help="cpu (default) or cuda")
@@ -33,14 +36,16 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
-def load_learned_model(path: str, problem: str, problem_kwargs: dict, device: str | None):
+def load_learned_model(path: str, problem: str, problem_kwargs: dict, device: str | None,
+                       rejuvenation_scale: float | None = None):
     """The learned model at ``path`` with ``problem`` as its task (a picklable factory's body)."""
     from torchrl_voila.envs import LearnedPOMDPModel, make_model
 
     kwargs = dict(problem_kwargs)
     if device is not None:
         kwargs.setdefault("device", device)
-    return LearnedPOMDPModel.load(path, make_model(problem, **kwargs), device=device)
+    return LearnedPOMDPModel.load(path, make_model(problem, **kwargs), device=device,
+                                  rejuvenation_scale=rejuvenation_scale)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -59,6 +64,9 @@ def run(args: argparse.Namespace) -> int:
     if not model_path.is_file():
         print(f"voila eval: no learned model at {model_path}; run `voila train --out {args.run}` first",
               file=sys.stderr)
+        return 2
+    if args.rejuvenation_scale is not None and not args.rejuvenation_scale >= 0:
+        print(f"voila eval: --rejuvenation-scale must be >= 0, got {args.rejuvenation_scale}", file=sys.stderr)
         return 2
     recorded = LearnedPOMDPModel.load(model_path).problem or {}  # validates the file before any episode
     problem = args.problem or recorded.get("name")
@@ -93,6 +101,7 @@ def run(args: argparse.Namespace) -> int:
         "problem_kwargs": problem_kwargs,
         "planner": "vopp",
         "planner_kwargs": planner_kwargs,
+        "rejuvenation_scale": args.rejuvenation_scale,
         "seed": args.seed,
         "summary": summary,
         "episodes": [r.to_dict() for r in results],
@@ -113,6 +122,7 @@ def _evaluate(evaluate, problem, problem_kwargs, planner_kwargs, model_path, arg
         workers=args.workers,
         progress=not args.no_progress,
         device=args.device,
-        planner_model=functools.partial(load_learned_model, str(model_path), problem, problem_kwargs, args.device),
+        planner_model=functools.partial(load_learned_model, str(model_path), problem, problem_kwargs, args.device,
+                                        args.rejuvenation_scale),
         desc=f"VOPP + learned model on {problem}",
     )

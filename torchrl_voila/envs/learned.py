@@ -62,6 +62,9 @@ class LearnedPOMDPModel(POMDPModel):
             rebuild them; the trainer fills it in.
         problem: ``{"name": ..., "kwargs": {...}}`` of the task (lets :meth:`load` rebuild it).
         transition_residual: ``f_T`` returns the step ``s' - s`` (default ``False``: ``s'``).
+        rejuvenation_scale: the particle filter's roughening after resampling, as a fraction
+            of each state feature's standard deviation in the training data (default 0.03;
+            0 turns it off). See :meth:`_rejuvenate`.
         device, seed: as for every model (default device: the task model's).
 
     Examples:
@@ -94,6 +97,7 @@ class LearnedPOMDPModel(POMDPModel):
         network_kwargs: dict[str, dict] | None = None,
         problem: dict | None = None,
         transition_residual: bool = False,
+        rejuvenation_scale: float = 0.03,
         device=None,
         seed: int | None = 0,
     ) -> None:
@@ -128,6 +132,9 @@ class LearnedPOMDPModel(POMDPModel):
         self.network_kwargs = {name: dict(kw) for name, kw in (network_kwargs or {}).items()}
         self.problem = dict(problem) if problem is not None else None
         self.transition_residual = bool(transition_residual)
+        if not rejuvenation_scale >= 0:
+            raise ValueError(f"LearnedPOMDPModel: rejuvenation_scale must be >= 0, got {rejuvenation_scale}")
+        self.rejuvenation_scale = float(rejuvenation_scale)
         self._check_network_dims()
 
     def _build_codecs(self) -> None:
@@ -223,6 +230,53 @@ class LearnedPOMDPModel(POMDPModel):
         observation_vector = self.observation_codec.encode(observation)
         return self.likelihood(state_vector, action, observation_vector).float()
 
+    def _state_feature_scale(self) -> torch.Tensor:
+        """Per-feature standard deviation of the training states (the likelihood's statistics)."""
+        for net, attr in ((self.likelihood, "state_normalizer"), (self.transition_generator, "cond_normalizer")):
+            normalizer = getattr(net, attr, None)
+            if normalizer is not None and normalizer.scale.shape == (self.state_codec.dim,):
+                return normalizer.scale.to(self.device)
+        return torch.ones(self.state_codec.dim, device=self.device)
+
+    @torch.no_grad()
+    def _rejuvenate(self, belief, action, observation, prior, generator):
+        """Roughening with a likelihood check: one Metropolis move per particle.
+
+        After resampling, a sharp learned ``f_T`` on deterministic dynamics leaves copies of a
+        few particles that never move apart again; once none sits where the system is, no
+        observation can pull the belief back (FloorPositioning: the whole cloud one step
+        behind the robot, then drifting to the wrong floor). The task's own jitter uses task
+        knowledge (its walls), so the learned model does its own: each particle proposes
+        ``s* = s + rejuvenation_scale * std * N(0, I)`` (in the flat state encoding, projected
+        into the state spec) and moves there with probability ``min(1, l(s*, a, o) / l(s, a, o))``
+        under the current observation, so the cloud spreads only where the observation allows.
+        A proposal the task calls terminal (``reward_and_termination(s, a, s*)``) is refused:
+        the real episode has not ended.
+        """
+        if self.rejuvenation_scale == 0.0:
+            return belief
+        b, p = belief.batch_size
+        state = belief["state"].reshape(b * p)
+        flat_action = action.reshape(b, 1).expand(b, p).reshape(b * p)
+        flat_observation = observation.unsqueeze(1).expand(b, p, *observation.shape[1:]).reshape(
+            b * p, *observation.shape[1:]
+        )
+        vector = self.state_codec.encode(state)
+        step = self._noise(b * p, self.state_codec.dim, generator) * (self.rejuvenation_scale * self._state_feature_scale())
+        proposal = self.state_codec.decode(vector + step)
+        log_ratio = self._observation_log_prob(proposal, flat_action, flat_observation) - self._observation_log_prob(
+            state, flat_action, flat_observation
+        )
+        log_u = torch.rand(b * p, generator=generator, device=generator.device).to(self.device).log()
+        _, terminal = self.task_model.reward_and_termination(state, flat_action, proposal)
+        accept = (log_u < log_ratio) & ~terminal.reshape(b * p).bool()
+        new_state = proposal.apply(
+            lambda new, old: torch.where(accept.reshape(-1, *(1,) * (old.dim() - 1)), new, old), state
+        )
+        out = belief.copy()
+        out.set("state", new_state.reshape(b, p))
+        return out
+
     # ------------------------------------------------------------------ persistence
     def state_dict(self) -> dict[str, Any]:
         """Everything :meth:`load` needs: network classes, kwargs and weights, dims, problem."""
@@ -246,6 +300,7 @@ class LearnedPOMDPModel(POMDPModel):
             "num_actions": self.num_actions,
             "problem": self.problem,
             "transition_residual": self.transition_residual,
+            "rejuvenation_scale": self.rejuvenation_scale,
         }
 
     def save(self, path: str | os.PathLike) -> None:
@@ -262,10 +317,12 @@ class LearnedPOMDPModel(POMDPModel):
         *,
         device=None,
         seed: int | None = 0,
+        rejuvenation_scale: float | None = None,
     ) -> "LearnedPOMDPModel":
         """Restore a model saved by :meth:`save`.
 
         ``task_model`` defaults to the problem recorded in the file (``make_model(name, **kwargs)``).
+        ``rejuvenation_scale`` overrides the saved one (files older than the option: 0.03).
         A damaged file raises :class:`~torchrl_voila.trainers.checkpoint.CheckpointError` naming it.
         """
         from torchrl_voila.envs.registry import make_model
@@ -289,7 +346,10 @@ class LearnedPOMDPModel(POMDPModel):
                 raise CheckpointError(f"{path}: cannot rebuild network {name!r} ({entry['class']}): {exc}") from exc
             networks[name], kwargs[name] = net, entry["kwargs"]
         model = cls(task_model, **networks, network_kwargs=kwargs, problem=problem,
-                    transition_residual=state.get("transition_residual", False), device=device, seed=seed)
+                    transition_residual=state.get("transition_residual", False),
+                    rejuvenation_scale=state.get("rejuvenation_scale", 0.03) if rejuvenation_scale is None
+                    else rejuvenation_scale,
+                    device=device, seed=seed)
         if (model.state_codec.dim, model.observation_codec.dim) != (state["state_dim"], state["observation_dim"]):
             raise ValueError(
                 f"{path} was trained for state dim {state['state_dim']} and observation dim "
