@@ -68,7 +68,10 @@ def test_end_to_end_all_stages(data_dir, tmp_path):
         assert result["steps"] == TINY.steps(stage) and result["steps_per_s"] > 0
         assert all(torch.isfinite(torch.tensor(v)) for v in result["metrics"].values())
     assert set(summary["stages"]["diffusion"]["metrics"]) == {"loss_diffusion_transition", "loss_diffusion_observation"}
-    assert set(summary["stages"]["likelihood"]["metrics"]) == {"loss_likelihood", "likelihood_accuracy"}
+    # the default likelihood is an ensemble of three, one contrastive loss each
+    assert set(summary["stages"]["likelihood"]["metrics"]) == {
+        f"{key}_likelihood{k}" for key in ("loss_likelihood", "likelihood_accuracy") for k in range(3)
+    }
     assert json.loads((run / "training_summary.json").read_text()) == summary
     # metrics logged through TorchRL's CSV logger, one row per log_every steps
     rows = (run / "logs" / "scalars" / "diffusion" / "loss_diffusion_transition.csv").read_text().split()
@@ -87,7 +90,34 @@ def test_end_to_end_all_stages(data_dir, tmp_path):
     step_scale = {k: v for k, v in denoiser.items() if k.startswith("sample_normalizer") and "scale" in k}
     assert step_scale and all(float(v.max()) < 0.1 for v in step_scale.values())  # steps are <= 0.05; positions ~0.3-0.6
     # normalisation statistics were fitted on the data and travel with the model
-    assert not torch.equal(model.likelihood.observation_normalizer.scale, torch.ones(4))
+    members = model.likelihood.members
+    assert len(members) == 3 and not torch.equal(members[0].observation_normalizer.scale, torch.ones(4))
+    assert not torch.equal(members[0].state_frequencies, members[1].state_frequencies)
+
+
+def test_single_likelihood_and_ensemble_members_on_their_own_minibatches(data_dir, tmp_path, monkeypatch):
+    from torchrl_voila.modules import LikelihoodModel
+    from torchrl_voila.objectives import ContrastiveLikelihoodLoss
+
+    single = train_voila(data_dir, tmp_path / "single", config=dataclasses.replace(TINY, likelihood_ensemble=1), **QUIET)
+    assert set(single["stages"]["likelihood"]["metrics"]) == {"loss_likelihood", "likelihood_accuracy"}
+    assert type(LearnedPOMDPModel.load(single["learned_model"]).likelihood) is LikelihoodModel
+    # each member's loss gets its own whole clusters of one draw: disjoint anchors, full size
+    seen = []
+    forward = ContrastiveLikelihoodLoss.forward
+
+    def spy(self, tensordict):
+        seen.append((id(self.likelihood), tensordict["index"].clone()))
+        return forward(self, tensordict)
+
+    monkeypatch.setattr(ContrastiveLikelihoodLoss, "forward", spy)
+    train_voila(data_dir, tmp_path / "ens", stage="likelihood", config=TINY, **QUIET)
+    assert len(seen) == 3 * TINY.likelihood_steps and len({member for member, _ in seen[:3]}) == 3
+    for k in range(0, len(seen), 3):
+        parts = [index for _, index in seen[k:k + 3]]
+        assert all(p.numel() == TINY.likelihood_batch_size for p in parts)
+        anchors = [set(p[:: TINY.likelihood_cluster_size].tolist()) for p in parts]
+        assert not (anchors[0] & anchors[1] or anchors[0] & anchors[2] or anchors[1] & anchors[2])
 
 
 @pytest.mark.parametrize("stop_at", [("diffusion", 3), ("distill", 3), ("likelihood", 3)])

@@ -31,7 +31,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                             help=f"steps of the {stage} stage (default {getattr(defaults, f'{stage}_steps')})")
     for field, kind in (("batch_size", int), ("likelihood_batch_size", int), ("likelihood_cluster_size", int),
                         ("likelihood_neighbour_pool", int), ("likelihood_fourier_features", int),
-                        ("likelihood_fourier_scale", float), ("sampler_fourier_features", int),
+                        ("likelihood_fourier_scale", float), ("likelihood_ensemble", int),
+                        ("sampler_fourier_features", int),
                         ("sampler_fourier_scale", float), ("learning_rate", float),
                         ("lr_schedule", str), ("lr_final_fraction", float),
                         ("hidden_dim", int), ("num_layers", int), ("num_ode_steps", int),

@@ -11,6 +11,7 @@ from torchrl_voila.modules.networks import (
     Denoiser,
     FeatureNormalizer,
     Generator,
+    LikelihoodEnsemble,
     LikelihoodModel,
     sinusoidal_embedding,
 )
@@ -25,6 +26,7 @@ __all__ = [
     "ImageAutoencoder",
     "ImageDecoder",
     "ImageEncoder",
+    "LikelihoodEnsemble",
     "LikelihoodModel",
     "NoiseSchedule",
     "ode_sample",

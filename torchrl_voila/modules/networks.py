@@ -34,6 +34,7 @@ __all__ = [
     "Denoiser",
     "FeatureNormalizer",
     "Generator",
+    "LikelihoodEnsemble",
     "LikelihoodModel",
     "fourier_encode",
     "fourier_frequencies",
@@ -508,6 +509,7 @@ class LikelihoodModel(_Wrappable):
         num_layers: int = 3,
         fourier_features: int = 0,
         fourier_scale: float = 5.0,
+        fourier_seed: int = 0,
     ) -> None:
         super().__init__()
         if obs_dim < 1:
@@ -525,7 +527,7 @@ class LikelihoodModel(_Wrappable):
         # a sharp sensor makes l vary over a few hundredths of a standard deviation, which a
         # plain MLP on raw inputs smooths over.
         if self.fourier_features:
-            gen = torch.Generator().manual_seed(0)
+            gen = torch.Generator().manual_seed(int(fourier_seed))
             self.register_buffer("state_frequencies",
                                  fourier_frequencies(self.state_dim, self.fourier_features, fourier_scale, gen))
             self.register_buffer("observation_frequencies",
@@ -585,6 +587,66 @@ class LikelihoodModel(_Wrappable):
         state_part = self._state_part(next_state, action)  # [N, H]
         obs_part = self._observation_part(observation)  # [M, H]
         return self.net.body(state_part.unsqueeze(1) + obs_part.unsqueeze(0)).squeeze(-1)
+
+
+class LikelihoodEnsemble(_Wrappable):
+    """The mean logit of ``members`` :class:`LikelihoodModel` s, each with its own init and Fourier features.
+
+    Why: a learned likelihood's error on states the sensor cannot tell apart (FloorPositioning's
+    mirrored floors) is about half a nat per update with no consistent sign, and the filter
+    multiplies the updates; members trained on their own minibatches err nearly independently,
+    so the mean of ``K`` shrinks that error by about ``sqrt(K)`` (measured: 0.59 -> 0.39 nats
+    with three). Each member is trained with its own contrastive loss (the trainer does it).
+
+    Examples:
+        >>> lik = LikelihoodEnsemble(state_dim=3, num_actions=2, obs_dim=4, members=3, hidden_dim=16)
+        >>> s, a, o = torch.randn(5, 3), torch.randint(2, (5,)), torch.randn(6, 4)
+        >>> lik(s, a, o[:5]).shape, lik.pairwise_logits(s, a, o).shape
+        (torch.Size([5]), torch.Size([5, 6]))
+    """
+
+    default_in_keys = LikelihoodModel.default_in_keys
+    default_out_keys = LikelihoodModel.default_out_keys
+
+    def __init__(self, state_dim: int, num_actions: int, obs_dim: int, members: int = 3, **member_kwargs) -> None:
+        super().__init__()
+        if int(members) != members or members < 1:
+            raise ValueError(f"LikelihoodEnsemble: members must be an integer >= 1, got {members}")
+        if "fourier_seed" in member_kwargs:
+            raise ValueError("LikelihoodEnsemble: member k draws its Fourier features with seed k; do not pass fourier_seed")
+        self.members = nn.ModuleList(
+            LikelihoodModel(state_dim, num_actions, obs_dim, fourier_seed=k, **member_kwargs) for k in range(int(members))
+        )
+        self.state_dim, self.num_actions, self.obs_dim = int(state_dim), int(num_actions), int(obs_dim)
+
+    @property
+    def check_input_values(self) -> bool:
+        return all(member.check_input_values for member in self.members)
+
+    @check_input_values.setter
+    def check_input_values(self, value: bool) -> None:
+        for member in self.members:
+            member.check_input_values = value
+
+    @property
+    def state_normalizer(self) -> FeatureNormalizer:
+        """The members' (shared) state statistics."""
+        return self.members[0].state_normalizer
+
+    def fit_normalization(
+        self, next_state: torch.Tensor | None = None, observation: torch.Tensor | None = None
+    ) -> "LikelihoodEnsemble":
+        """Fit every member's standardisation statistics to training data."""
+        for member in self.members:
+            member.fit_normalization(next_state, observation)
+        return self
+
+    def forward(self, next_state, action, observation) -> torch.Tensor:
+        return torch.stack([member(next_state, action, observation) for member in self.members]).mean(0)
+
+    def pairwise_logits(self, next_state, action, observation) -> torch.Tensor:
+        """The members' mean :meth:`LikelihoodModel.pairwise_logits` ``[N, M]``."""
+        return torch.stack([member.pairwise_logits(next_state, action, observation) for member in self.members]).mean(0)
 
 
 def draw_normal(shape, generator: torch.Generator | None, like: torch.Tensor) -> torch.Tensor:

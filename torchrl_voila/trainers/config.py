@@ -15,7 +15,7 @@ STAGE_NETWORKS = {
 #: Config fields a resumed run must share with the run that wrote its checkpoints.
 ARCHITECTURE_FIELDS = (
     "hidden_dim", "num_layers", "seed", "num_ode_steps", "distill_noise_draws", "transition_residual",
-    "likelihood_fourier_features", "likelihood_fourier_scale", "sampler_fourier_features",
+    "likelihood_fourier_features", "likelihood_fourier_scale", "likelihood_ensemble", "sampler_fourier_features",
     "sampler_fourier_scale",
 )
 
@@ -44,6 +44,10 @@ class TrainingConfig:
     #: standard deviation of their frequencies (cycles per standard deviation of the input)
     likelihood_fourier_features: int = 32
     likelihood_fourier_scale: float = 5.0
+    #: independently initialised likelihood models, each on its own minibatches, averaged
+    #: (modules.LikelihoodEnsemble; 1: a single LikelihoodModel). Costs that many times the
+    #: likelihood's training and evaluation time.
+    likelihood_ensemble: int = 3
     #: random Fourier features of the state that the denoisers and generators are conditioned
     #: on (0: raw inputs): a wall makes f_T a step function of the state (blocked or moved).
     #: Low frequencies generalise best to held-out states (FloorPositioning, share of blocked
@@ -85,7 +89,7 @@ class TrainingConfig:
             if int(getattr(self, field)) < 0:
                 raise ValueError(f"{field} must be >= 0, got {getattr(self, field)}")
         for field in ("batch_size", "hidden_dim", "num_layers", "num_ode_steps", "checkpoint_every", "log_every",
-                      "likelihood_cluster_size", "likelihood_neighbour_pool"):
+                      "likelihood_cluster_size", "likelihood_neighbour_pool", "likelihood_ensemble"):
             if int(getattr(self, field)) < 1:
                 raise ValueError(f"{field} must be >= 1, got {getattr(self, field)}")
         if self.likelihood_batch_size < 2:
@@ -109,7 +113,7 @@ class TrainingConfig:
 # ---------------------------------------------------------------------------- networks
 def build_networks(state_dim: int, observation_dim: int, num_actions: int, config: TrainingConfig) -> dict:
     """``{name: (network, constructor kwargs)}`` of the five VOiLA networks (untrained)."""
-    from torchrl_voila.modules.networks import Denoiser, Generator, LikelihoodModel
+    from torchrl_voila.modules.networks import Denoiser, Generator, LikelihoodEnsemble, LikelihoodModel
 
     width = dict(hidden_dim=config.hidden_dim, num_layers=config.num_layers)
     sampler = dict(cond_dim=state_dim, cond_fourier_features=config.sampler_fourier_features,
@@ -123,6 +127,9 @@ def build_networks(state_dim: int, observation_dim: int, num_actions: int, confi
                                              fourier_features=config.likelihood_fourier_features,
                                              fourier_scale=config.likelihood_fourier_scale)),
     }
+    if config.likelihood_ensemble > 1:
+        cls, kwargs = specs["likelihood"]
+        specs["likelihood"] = (LikelihoodEnsemble, dict(kwargs, members=config.likelihood_ensemble))
     out = {}
     for name, (cls, kwargs) in specs.items():
         kwargs = dict(kwargs, num_actions=num_actions, **width)

@@ -76,9 +76,15 @@ def _stage_losses(stage: str, nets: dict, teachers: dict, config: TrainingConfig
             cond="next_state", action="action", noise="observation_noise", teacher_sample="observation_teacher"
         )
         return {"transition": transition, "observation": observation}
-    likelihood = ContrastiveLikelihoodLoss(nets["likelihood"])
-    likelihood.set_keys(next_state="next_state", action="action", observation="observation")
-    return {"likelihood": likelihood}
+    members = getattr(nets["likelihood"], "members", None)
+    models = {"likelihood": nets["likelihood"]} if members is None else {
+        f"likelihood{k}": member for k, member in enumerate(members)
+    }
+    out = {}
+    for name, model in models.items():
+        out[name] = ContrastiveLikelihoodLoss(model)
+        out[name].set_keys(next_state="next_state", action="action", observation="observation")
+    return out
 
 
 def _distillation_set(data: TensorDict, losses: dict, config: TrainingConfig, progress: bool) -> TensorDict:
@@ -126,12 +132,15 @@ def train_stage(
         data = _distillation_set(data, losses, config, progress)
     precompute_time = time.perf_counter() - precompute_start
     batch_size = config.likelihood_batch_size if stage == "likelihood" else config.batch_size
+    # The members of a likelihood ensemble each get their own minibatch (that is what keeps
+    # their errors apart): one draw of len(losses) batches, split in order (whole clusters).
+    split_batch = stage == "likelihood" and len(losses) > 1
     sampler = None  # RandomSampler
     if stage == "likelihood":  # its cluster_size=1 samples uniformly too
         sampler = NeighbourhoodSampler(
             "observation", cluster_size=config.likelihood_cluster_size, pool_size=config.likelihood_neighbour_pool
         )
-    buffer = _replay_buffer(data, batch_size, sample_rng, sampler)
+    buffer = _replay_buffer(data, batch_size * (len(losses) if split_batch else 1), sample_rng, sampler)
     parameters = [p for net in trained.values() for p in net.parameters()]
     optimizer = torch.optim.Adam(parameters, lr=config.learning_rate)
     generators = {"sampler": sample_rng, "loss": loss_rng}
@@ -166,7 +175,8 @@ def train_stage(
         while step < total_steps:
             set_learning_rate(optimizer, config, step, total_steps)
             batch = buffer.sample()
-            outputs = {name: loss(batch) for name, loss in losses.items()}
+            batches = batch.split(batch_size) if split_batch else [batch] * len(losses)
+            outputs = {name: loss(part) for (name, loss), part in zip(losses.items(), batches)}
             total = sum(out[loss.loss_key] for out, loss in zip(outputs.values(), losses.values()))
             optimizer.zero_grad(set_to_none=True)
             total.backward()
