@@ -243,10 +243,11 @@ class LearnedPOMDPModel(POMDPModel):
         """Roughening with a likelihood check: one Metropolis move per particle.
 
         After resampling, a sharp learned ``f_T`` on deterministic dynamics leaves copies of a
-        few particles that never move apart again; once none sits where the system is, no
-        observation can pull the belief back (FloorPositioning: the whole cloud one step
-        behind the robot, then drifting to the wrong floor). The task's own jitter uses task
-        knowledge (its walls), so the learned model does its own: each particle proposes
+        few particles that never move apart again; once none sits where the system is, the
+        observations can only pick the least wrong copy (FloorPositioning: each floor's cloud
+        collapsed to a point, so the floor's evidence rested on one position's likelihood
+        error, and the robot pushed against walls it believed itself clear of). The task's own
+        jitter uses task knowledge (its walls), so the learned model does its own: each particle proposes
         ``s* = s + rejuvenation_scale * std * N(0, I)`` (in the flat state encoding, projected
         into the state spec) and moves there with probability ``min(1, l(s*, a, o) / l(s, a, o))``
         under the current observation, so the cloud spreads only where the observation allows.

@@ -219,10 +219,10 @@ def train_stage(
 def learning_rate_at(config: TrainingConfig, step: int, total_steps: int) -> float:
     """The learning rate of optimizer step ``step`` of ``total_steps`` under ``config.lr_schedule``.
 
-    ``"cosine"`` decays from ``learning_rate`` to ``lr_final_fraction`` of it over the stage: the
-    late small steps are what resolve the sharp parts of the learned functions (a wall blocks
-    a move or not), which a constant rate keeps jumping over. A function of the step alone, so
-    a resumed stage continues on the same curve.
+    ``"cosine"`` decays from ``learning_rate`` to ``lr_final_fraction`` of it over the stage, so
+    the last steps refine instead of jumping around the sharp parts of the learned functions
+    (a wall blocks a move or not). A function of the step alone, so a resumed stage continues
+    on the same curve (a stage continued to more steps follows the new, longer curve).
 
     Examples:
         >>> config = TrainingConfig(learning_rate=1e-3, lr_final_fraction=0.0)
