@@ -85,7 +85,8 @@ class TrainingConfig:
         return int(getattr(self, f"{stage}_steps"))
 
     def validate(self) -> "TrainingConfig":
-        for field in ("diffusion_steps", "distill_steps", "likelihood_steps"):
+        for field in ("diffusion_steps", "distill_steps", "likelihood_steps", "distill_noise_draws",
+                      "sampler_fourier_features", "likelihood_fourier_features"):
             if int(getattr(self, field)) < 0:
                 raise ValueError(f"{field} must be >= 0, got {getattr(self, field)}")
         for field in ("batch_size", "hidden_dim", "num_layers", "num_ode_steps", "checkpoint_every", "log_every",
@@ -94,19 +95,13 @@ class TrainingConfig:
                 raise ValueError(f"{field} must be >= 1, got {getattr(self, field)}")
         if self.likelihood_batch_size < 2:
             raise ValueError(f"likelihood_batch_size must be >= 2 (in-batch negatives), got {self.likelihood_batch_size}")
-        if self.distill_noise_draws < 0:
-            raise ValueError(f"distill_noise_draws must be >= 0, got {self.distill_noise_draws}")
-        if int(self.sampler_fourier_features) < 0 or int(self.likelihood_fourier_features) < 0:
-            raise ValueError("sampler_fourier_features and likelihood_fourier_features must be >= 0")
-        for field in ("sampler_fourier_scale", "likelihood_fourier_scale"):
+        for field in ("sampler_fourier_scale", "likelihood_fourier_scale", "learning_rate"):
             if not getattr(self, field) > 0:
                 raise ValueError(f"{field} must be positive, got {getattr(self, field)}")
         if self.lr_schedule not in ("cosine", "constant"):
             raise ValueError(f"lr_schedule must be 'cosine' or 'constant', got {self.lr_schedule!r}")
         if not 0.0 <= self.lr_final_fraction <= 1.0:
             raise ValueError(f"lr_final_fraction must be in [0, 1], got {self.lr_final_fraction}")
-        if not self.learning_rate > 0:
-            raise ValueError(f"learning_rate must be positive, got {self.learning_rate}")
         return self
 
 
