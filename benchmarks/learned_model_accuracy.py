@@ -21,6 +21,10 @@ the same random policy as ``voila collect``, then reports:
   log-ratio. The filter multiplies these ratios step after step, so a few nats per step
   become a confident belief in the wrong state (FloorPositioning's mirrored floors).
 
+The likelihood figures are those of ``l`` as trained: the model is loaded with
+``likelihood_exponent=1`` (the filter's tempering ``beta`` would scale the nats by ``beta``
+and leave the rankings alone).
+
     python benchmarks/learned_model_accuracy.py --run runs/fp
     python benchmarks/learned_model_accuracy.py --run runs/fp/learned_model.pt --transitions 5000 --json acc.json
 """
@@ -167,7 +171,7 @@ def main(argv=None) -> int:
     if not path.is_file():
         print(f"learned_model_accuracy: no learned model at {path}", file=sys.stderr)
         return 2
-    model = LearnedPOMDPModel.load(path)
+    model = LearnedPOMDPModel.load(path, likelihood_exponent=1.0)  # l as trained, untempered
     problem = model.problem or {}
     if "name" not in problem:
         print(f"learned_model_accuracy: {path} records no problem", file=sys.stderr)

@@ -92,7 +92,26 @@ def test_step_uses_the_networks_on_flat_vectors():
     assert torch.allclose(nxt["state", "position"], expected_state)
     assert torch.allclose(nxt["observation"], expected_obs)
     log_prob = model.observation_log_prob(nxt["state"], td["action"], nxt["observation"])
-    assert log_prob.shape == (8,) and torch.allclose(log_prob, logit)
+    assert log_prob.shape == (8,) and torch.allclose(log_prob, model.likelihood_exponent * logit)
+
+
+def test_likelihood_exponent_tempers_every_weight_and_travels_with_the_model(tmp_path):
+    model = tiny_model()
+    nxt = _step(model, n=16)["next"]
+    action = torch.arange(16) % 9
+    raw = model.likelihood(nxt["state", "position"], action, nxt["observation"])
+    assert model.likelihood_exponent == 0.3  # the default
+    for beta in (1.0, 0.5, 0.3):
+        model.likelihood_exponent = beta
+        got = model.observation_log_prob(nxt["state"], action, nxt["observation"])
+        assert torch.allclose(got, beta * raw)
+    model.likelihood_exponent = 0.5
+    model.save(tmp_path / "m.pt")
+    assert LearnedPOMDPModel.load(tmp_path / "m.pt").likelihood_exponent == 0.5
+    assert LearnedPOMDPModel.load(tmp_path / "m.pt", likelihood_exponent=1.0).likelihood_exponent == 1.0
+    for bad in (0.0, -0.5, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="likelihood_exponent must be in"):
+            tiny_model(likelihood_exponent=bad)
 
 
 def test_residual_transition_adds_the_generated_step_to_the_state(tmp_path):
@@ -183,11 +202,11 @@ class _PeakedLikelihood(torch.nn.Module):
         return -(state - observation[..., :2]).square().sum(-1) / (2 * self.sigma**2)
 
 
-def _peaked_model(scale: float, sigma: float = 0.03) -> LearnedPOMDPModel:
+def _peaked_model(scale: float, sigma: float = 0.03, exponent: float = 1.0) -> LearnedPOMDPModel:
     torch.manual_seed(0)
     return LearnedPOMDPModel(FloorPositioning(seed=0), Generator(**KWARGS["transition_generator"]),
                              Generator(**KWARGS["observation_generator"]), _PeakedLikelihood(sigma),
-                             rejuvenation_scale=scale)
+                             rejuvenation_scale=scale, likelihood_exponent=exponent)
 
 
 def test_rejuvenation_spreads_a_collapsed_belief_and_keeps_the_likelihood_invariant():
@@ -204,6 +223,12 @@ def test_rejuvenation_spreads_a_collapsed_belief_and_keeps_the_likelihood_invari
     position = belief["state", "position"][0]
     assert (position - centre).mean(0).abs().max() < 0.002
     assert torch.allclose(position.std(0), torch.full((2,), 0.03), rtol=0.06)
+    # With the tempered likelihood exp(l)^0.25 the invariant cloud is twice as wide.
+    tempered = _peaked_model(scale=0.04, exponent=0.25)
+    wide = TensorDict({"state": {"position": centre + 0.06 * torch.randn(1, 20000, 2, generator=gen)}}, [1, 20000])
+    for _ in range(20):
+        wide = tempered.rejuvenate(wide, action, observation, generator=gen)
+    assert torch.allclose(wide["state", "position"][0].std(0), torch.full((2,), 0.06), rtol=0.06)
     # A belief collapsed onto one point 5 cm from the peak spreads out and moves towards it.
     collapsed = TensorDict({"state": {"position": (centre + torch.tensor([0.05, 0.0])).expand(1, 4000, 2).clone()}},
                            [1, 4000])

@@ -29,6 +29,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rejuvenation-scale", type=float, default=None,
                         help="the filter's learned-model roughening, a fraction of each state feature's std "
                              "(default: the model's, 0.03; 0 turns it off)")
+    parser.add_argument("--likelihood-exponent", type=float, default=None,
+                        help="the power beta of the tempered learned likelihood exp(l)^beta, in (0, 1] "
+                             "(default: the model's, 0.3; 1 is the likelihood as trained)")
     parser.add_argument("--workers", type=int, default=1, help="episode worker processes")
     parser.add_argument("--seed", type=int, default=0, help="seed of the first episode")
     parser.add_argument("--device", default=None, help="cpu (default) or cuda")
@@ -37,7 +40,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def load_learned_model(path: str, problem: str, problem_kwargs: dict, device: str | None,
-                       rejuvenation_scale: float | None = None):
+                       rejuvenation_scale: float | None = None, likelihood_exponent: float | None = None):
     """The learned model at ``path`` with ``problem`` as its task (a picklable factory's body)."""
     from torchrl_voila.envs import LearnedPOMDPModel, make_model
 
@@ -45,7 +48,7 @@ def load_learned_model(path: str, problem: str, problem_kwargs: dict, device: st
     if device is not None:
         kwargs.setdefault("device", device)
     return LearnedPOMDPModel.load(path, make_model(problem, **kwargs), device=device,
-                                  rejuvenation_scale=rejuvenation_scale)
+                                  rejuvenation_scale=rejuvenation_scale, likelihood_exponent=likelihood_exponent)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -67,6 +70,9 @@ def run(args: argparse.Namespace) -> int:
         return 2
     if args.rejuvenation_scale is not None and not args.rejuvenation_scale >= 0:
         print(f"voila eval: --rejuvenation-scale must be >= 0, got {args.rejuvenation_scale}", file=sys.stderr)
+        return 2
+    if args.likelihood_exponent is not None and not 0 < args.likelihood_exponent <= 1:
+        print(f"voila eval: --likelihood-exponent must be in (0, 1], got {args.likelihood_exponent}", file=sys.stderr)
         return 2
     recorded = LearnedPOMDPModel.load(model_path).problem or {}  # validates the file before any episode
     problem = args.problem or recorded.get("name")
@@ -102,6 +108,7 @@ def run(args: argparse.Namespace) -> int:
         "planner": "vopp",
         "planner_kwargs": planner_kwargs,
         "rejuvenation_scale": args.rejuvenation_scale,
+        "likelihood_exponent": args.likelihood_exponent,
         "seed": args.seed,
         "summary": summary,
         "episodes": [r.to_dict() for r in results],
@@ -123,6 +130,6 @@ def _evaluate(evaluate, problem, problem_kwargs, planner_kwargs, model_path, arg
         progress=not args.no_progress,
         device=args.device,
         planner_model=functools.partial(load_learned_model, str(model_path), problem, problem_kwargs, args.device,
-                                        args.rejuvenation_scale),
+                                        args.rejuvenation_scale, args.likelihood_exponent),
         desc=f"VOPP + learned model on {problem}",
     )

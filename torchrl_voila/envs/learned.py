@@ -65,6 +65,9 @@ class LearnedPOMDPModel(POMDPModel):
         rejuvenation_scale: the particle filter's roughening after resampling, as a fraction
             of each state feature's standard deviation in the training data (default 0.03;
             0 turns it off). See :meth:`_rejuvenate`.
+        likelihood_exponent: the power ``beta`` of the tempered likelihood ``exp(l)^beta``
+            that weights particles in the filter, the planner's tree and rejuvenation (default
+            0.3; 1 is the likelihood as trained). See :meth:`_observation_log_prob`.
         device, seed: as for every model (default device: the task model's).
 
     Examples:
@@ -98,6 +101,7 @@ class LearnedPOMDPModel(POMDPModel):
         problem: dict | None = None,
         transition_residual: bool = False,
         rejuvenation_scale: float = 0.03,
+        likelihood_exponent: float = 0.3,
         device=None,
         seed: int | None = 0,
     ) -> None:
@@ -135,6 +139,9 @@ class LearnedPOMDPModel(POMDPModel):
         if not rejuvenation_scale >= 0:
             raise ValueError(f"LearnedPOMDPModel: rejuvenation_scale must be >= 0, got {rejuvenation_scale}")
         self.rejuvenation_scale = float(rejuvenation_scale)
+        if not 0 < likelihood_exponent <= 1:
+            raise ValueError(f"LearnedPOMDPModel: likelihood_exponent must be in (0, 1], got {likelihood_exponent}")
+        self.likelihood_exponent = float(likelihood_exponent)
         self._check_network_dims()
 
     def _build_codecs(self) -> None:
@@ -225,10 +232,20 @@ class LearnedPOMDPModel(POMDPModel):
 
     @torch.no_grad()
     def _observation_log_prob(self, next_state, action, observation):
-        # l(s', a, o): an unnormalised log-likelihood; exp(l) are relative particle weights.
+        """``beta * l(s', a, o)``: an unnormalised, tempered log-likelihood (relative weights).
+
+        Why tempered: the learned ``l`` errs by a few tenths of a nat where the real sensor
+        cannot tell two states apart (FloorPositioning's mirrored floors), and along a path
+        the errors of neighbouring positions share a sign, so a filter that multiplies them
+        step after step grows sure of one floor where the exact posterior stays at 0.5. The
+        power ``beta = likelihood_exponent`` scales that drift down by ``beta`` while real
+        evidence, many nats per reading wherever the readings differ by more than their
+        noise, still decides; it is the standard remedy for a misspecified likelihood
+        (a "power posterior").
+        """
         state_vector = self.state_codec.encode(next_state)
         observation_vector = self.observation_codec.encode(observation)
-        return self.likelihood(state_vector, action, observation_vector).float()
+        return self.likelihood_exponent * self.likelihood(state_vector, action, observation_vector).float()
 
     def _state_feature_scale(self) -> torch.Tensor:
         """Per-feature standard deviation of the training states (the likelihood's statistics)."""
@@ -302,6 +319,7 @@ class LearnedPOMDPModel(POMDPModel):
             "problem": self.problem,
             "transition_residual": self.transition_residual,
             "rejuvenation_scale": self.rejuvenation_scale,
+            "likelihood_exponent": self.likelihood_exponent,
         }
 
     def save(self, path: str | os.PathLike) -> None:
@@ -319,11 +337,13 @@ class LearnedPOMDPModel(POMDPModel):
         device=None,
         seed: int | None = 0,
         rejuvenation_scale: float | None = None,
+        likelihood_exponent: float | None = None,
     ) -> "LearnedPOMDPModel":
         """Restore a model saved by :meth:`save`.
 
         ``task_model`` defaults to the problem recorded in the file (``make_model(name, **kwargs)``).
-        ``rejuvenation_scale`` overrides the saved one (files older than the option: 0.03).
+        ``rejuvenation_scale`` and ``likelihood_exponent`` override the saved ones (files older
+        than an option get its default: 0.03 and 0.3).
         A damaged file raises :class:`~torchrl_voila.trainers.checkpoint.CheckpointError` naming it.
         """
         from torchrl_voila.envs.registry import make_model
@@ -350,6 +370,8 @@ class LearnedPOMDPModel(POMDPModel):
                     transition_residual=state.get("transition_residual", False),
                     rejuvenation_scale=state.get("rejuvenation_scale", 0.03) if rejuvenation_scale is None
                     else rejuvenation_scale,
+                    likelihood_exponent=state.get("likelihood_exponent", 0.3) if likelihood_exponent is None
+                    else likelihood_exponent,
                     device=device, seed=seed)
         if (model.state_codec.dim, model.observation_codec.dim) != (state["state_dim"], state["observation_dim"]):
             raise ValueError(
