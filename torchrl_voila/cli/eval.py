@@ -74,7 +74,8 @@ def run(args: argparse.Namespace) -> int:
     if args.likelihood_exponent is not None and not 0 < args.likelihood_exponent <= 1:
         print(f"voila eval: --likelihood-exponent must be in (0, 1], got {args.likelihood_exponent}", file=sys.stderr)
         return 2
-    recorded = LearnedPOMDPModel.load(model_path).problem or {}  # validates the file before any episode
+    saved = LearnedPOMDPModel.load(model_path)  # validates the file before any episode
+    recorded = saved.problem or {}
     problem = args.problem or recorded.get("name")
     if problem is None:
         print(f"voila eval: {model_path} records no problem; pass --problem", file=sys.stderr)
@@ -107,8 +108,10 @@ def run(args: argparse.Namespace) -> int:
         "problem_kwargs": problem_kwargs,
         "planner": "vopp",
         "planner_kwargs": planner_kwargs,
-        "rejuvenation_scale": args.rejuvenation_scale,
-        "likelihood_exponent": args.likelihood_exponent,
+        # the values the filter used: the flags, or the model's own
+        "rejuvenation_scale": saved.rejuvenation_scale if args.rejuvenation_scale is None else args.rejuvenation_scale,
+        "likelihood_exponent": saved.likelihood_exponent if args.likelihood_exponent is None
+        else args.likelihood_exponent,
         "seed": args.seed,
         "summary": summary,
         "episodes": [r.to_dict() for r in results],
