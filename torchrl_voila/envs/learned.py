@@ -238,10 +238,11 @@ class LearnedPOMDPModel(POMDPModel):
         cannot tell two states apart (FloorPositioning's mirrored floors), and along a path
         the errors of neighbouring positions share a sign, so a filter that multiplies them
         step after step grows sure of one floor where the exact posterior stays at 0.5. The
-        power ``beta = likelihood_exponent`` scales that drift down by ``beta`` while real
-        evidence, many nats per reading wherever the readings differ by more than their
-        noise, still decides; it is the standard remedy for a misspecified likelihood
-        (a "power posterior").
+        power ``beta = likelihood_exponent`` scales that drift down by ``beta``; where the
+        readings differ by far more than their noise (the floors' stub rows) the learned
+        evidence is still many nats and still decides. It is the usual remedy for a
+        misspecified likelihood (a "power posterior"). Its cost: where ``l`` itself is too
+        flat (across a wall, docs/results.md) it weakens what evidence there is.
         """
         state_vector = self.state_codec.encode(next_state)
         observation_vector = self.observation_codec.encode(observation)
@@ -267,7 +268,8 @@ class LearnedPOMDPModel(POMDPModel):
         jitter uses task knowledge (its walls), so the learned model does its own: each particle proposes
         ``s* = s + rejuvenation_scale * std * N(0, I)`` (in the flat state encoding, projected
         into the state spec) and moves there with probability ``min(1, l(s*, a, o) / l(s, a, o))``
-        under the current observation, so the cloud spreads only where the observation allows.
+        under the current observation (``l`` tempered, as in :meth:`_observation_log_prob`),
+        so the cloud spreads only where the observation allows.
         A proposal the task calls terminal (``reward_and_termination(s, a, s*)``) is refused:
         the real episode has not ended.
         """
