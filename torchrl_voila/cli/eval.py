@@ -74,7 +74,9 @@ def run(args: argparse.Namespace) -> int:
     if args.likelihood_exponent is not None and not 0 < args.likelihood_exponent <= 1:
         print(f"voila eval: --likelihood-exponent must be in (0, 1], got {args.likelihood_exponent}", file=sys.stderr)
         return 2
-    saved = LearnedPOMDPModel.load(model_path)  # validates the file before any episode
+    # validates the file before any episode; carries the filter's options as the workers will use them
+    saved = LearnedPOMDPModel.load(model_path, rejuvenation_scale=args.rejuvenation_scale,
+                                   likelihood_exponent=args.likelihood_exponent)
     recorded = saved.problem or {}
     problem = args.problem or recorded.get("name")
     if problem is None:
@@ -108,10 +110,8 @@ def run(args: argparse.Namespace) -> int:
         "problem_kwargs": problem_kwargs,
         "planner": "vopp",
         "planner_kwargs": planner_kwargs,
-        # the values the filter used: the flags, or the model's own
-        "rejuvenation_scale": saved.rejuvenation_scale if args.rejuvenation_scale is None else args.rejuvenation_scale,
-        "likelihood_exponent": saved.likelihood_exponent if args.likelihood_exponent is None
-        else args.likelihood_exponent,
+        "rejuvenation_scale": saved.rejuvenation_scale,  # the values the filter used
+        "likelihood_exponent": saved.likelihood_exponent,
         "seed": args.seed,
         "summary": summary,
         "episodes": [r.to_dict() for r in results],
