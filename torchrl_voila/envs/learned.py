@@ -368,12 +368,13 @@ class LearnedPOMDPModel(POMDPModel):
             except Exception as exc:  # noqa: BLE001 - report which network does not fit
                 raise CheckpointError(f"{path}: cannot rebuild network {name!r} ({entry['class']}): {exc}") from exc
             networks[name], kwargs[name] = net, entry["kwargs"]
+        # Filter options: the caller's, else the file's; a file older than an option gets the
+        # constructor's default (one place for it).
+        overrides = {"rejuvenation_scale": rejuvenation_scale, "likelihood_exponent": likelihood_exponent}
+        options = {name: state[name] for name in overrides if name in state}
+        options.update({name: value for name, value in overrides.items() if value is not None})
         model = cls(task_model, **networks, network_kwargs=kwargs, problem=problem,
-                    transition_residual=state.get("transition_residual", False),
-                    rejuvenation_scale=state.get("rejuvenation_scale", 0.03) if rejuvenation_scale is None
-                    else rejuvenation_scale,
-                    likelihood_exponent=state.get("likelihood_exponent", 0.3) if likelihood_exponent is None
-                    else likelihood_exponent,
+                    transition_residual=state.get("transition_residual", False), **options,
                     device=device, seed=seed)
         if (model.state_codec.dim, model.observation_codec.dim) != (state["state_dim"], state["observation_dim"]):
             raise ValueError(
