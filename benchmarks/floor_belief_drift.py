@@ -148,6 +148,8 @@ def main(argv=None) -> dict:
                         help="with a learned model: all of it, or with the exact transition / likelihood")
     parser.add_argument("--likelihood-exponent", type=float, default=None,
                         help="a learned model's likelihood tempering beta (default: the model's; 1 = untempered)")
+    parser.add_argument("--observation-check", type=float, default=None,
+                        help="a learned model's f_Z consistency tolerance in feature stds (default: the model's; 0 = off)")
     parser.add_argument("--runs", type=int, default=20)
     parser.add_argument("--steps", type=int, default=20)
     parser.add_argument("--walk", default="random", choices=WALKS,
@@ -163,13 +165,15 @@ def main(argv=None) -> dict:
         model = make_model("floor_positioning")
     else:
         path = args.run if args.run.endswith(".pt") else f"{args.run}/learned_model.pt"
-        learned = LearnedPOMDPModel.load(path, likelihood_exponent=args.likelihood_exponent)
+        learned = LearnedPOMDPModel.load(path, likelihood_exponent=args.likelihood_exponent,
+                                         observation_check=args.observation_check)
         exact = make_model("floor_positioning")
         model = {"learned": learned, "exact-transition": _Hybrid(exact, learned),
                  "exact-likelihood": _Hybrid(learned, exact)}[args.parts]
     out = {"model": args.run, "parts": args.parts if args.run != "exact" else "exact"}
     if args.run != "exact":
         out["likelihood_exponent"] = learned.likelihood_exponent
+        out["observation_check"] = learned.observation_check
     out.update(belief_drift(model, runs=args.runs, steps=args.steps, particles=args.particles, seed=args.seed,
                             walk=args.walk))
     for key, value in out.items():

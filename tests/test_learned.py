@@ -77,7 +77,7 @@ def test_step_shapes_bounds_rewards_and_reproducibility():
 
 
 def test_step_uses_the_networks_on_flat_vectors():
-    model = tiny_model()
+    model = tiny_model(observation_check=0.0)  # l alone (the check has its own test)
     td = model.initial_belief(8, generator=torch.Generator().manual_seed(0))
     td["action"] = torch.full((8,), 2)
     gen = torch.Generator().manual_seed(11)
@@ -96,7 +96,7 @@ def test_step_uses_the_networks_on_flat_vectors():
 
 
 def test_likelihood_exponent_tempers_every_weight_and_travels_with_the_model(tmp_path):
-    model = tiny_model()
+    model = tiny_model(observation_check=0.0)
     nxt = _step(model, n=16)["next"]
     action = torch.arange(16) % 9
     raw = model.likelihood(nxt["state", "position"], action, nxt["observation"])
@@ -206,7 +206,7 @@ def _peaked_model(scale: float, sigma: float = 0.03, exponent: float = 1.0) -> L
     torch.manual_seed(0)
     return LearnedPOMDPModel(FloorPositioning(seed=0), Generator(**KWARGS["transition_generator"]),
                              Generator(**KWARGS["observation_generator"]), _PeakedLikelihood(sigma),
-                             rejuvenation_scale=scale, likelihood_exponent=exponent)
+                             rejuvenation_scale=scale, likelihood_exponent=exponent, observation_check=0.0)
 
 
 def test_rejuvenation_spreads_a_collapsed_belief_and_keeps_the_likelihood_invariant():
@@ -261,6 +261,55 @@ def test_rejuvenation_never_moves_a_particle_into_a_terminal_state(tmp_path):
     model.save(tmp_path / "m.pt")
     assert LearnedPOMDPModel.load(tmp_path / "m.pt").rejuvenation_scale == 0.05
     assert LearnedPOMDPModel.load(tmp_path / "m.pt", rejuvenation_scale=0.0).rejuvenation_scale == 0.0
+
+
+class _SideObservation(torch.nn.Module):
+    """``f_Z``: reading 0 is 1 above ``y = 0.5`` and 0 below (a wall the likelihood cannot see)."""
+
+    def forward(self, cond, action, noise):
+        return torch.nn.functional.pad((cond[:, 1:2] > 0.5).float(), (0, 3)) + 0 * noise
+
+
+def _side_model(check: float, penalty: float = 10.0, scale: float = 0.02) -> LearnedPOMDPModel:
+    torch.manual_seed(0)
+    return LearnedPOMDPModel(FloorPositioning(seed=0), Generator(**KWARGS["transition_generator"]), _SideObservation(),
+                             _PeakedLikelihood(10.0), rejuvenation_scale=scale, likelihood_exponent=1.0,
+                             observation_check=check, observation_check_penalty=penalty)
+
+
+def test_observation_check_penalises_states_whose_f_z_prediction_misses(tmp_path):
+    model = _side_model(check=0.2, penalty=10.0)  # no normalisers: feature std 1
+    y = torch.tensor([0.3, 0.49, 0.51, 0.7])
+    states = TensorDict({"position": torch.stack([torch.ones(4), y], -1)}, [4])
+    action = torch.zeros(4, dtype=torch.long)
+    for reading, below, above in ((1.0, 10.0, 0.0), (0.0, 0.0, 10.0), (0.3, 5.0, 10.0), (0.75, 10.0, 2.5)):
+        # a miss of 0 costs nothing, of 2 * 0.2 or more the full 10 nats, in between (miss / 0.2 - 1) * 10
+        observation = torch.tensor([[reading, 0.0, 0.0, 0.0]]).expand(4, 4)
+        got = model.observation_log_prob(states, action, observation)
+        raw = model.likelihood(states["position"], action, observation)
+        assert torch.allclose(raw - got, torch.tensor([below, below, above, above]), atol=1e-5)
+    # Rejuvenation with a flat l: 2 cm moves from just above the wall. With the check the
+    # cloud stays above it; without, a third of it wanders below.
+    observation = torch.tensor([[1.0, 0.0, 0.0, 0.0]])
+    start = TensorDict({"state": {"position": torch.tensor([1.0, 0.505]).expand(1, 4000, 2).clone()}}, [1, 4000])
+    below = {}
+    for check in (0.2, 0.0):
+        belief, gen, m = start, torch.Generator().manual_seed(0), _side_model(check=check)
+        for _ in range(20):
+            belief = m.rejuvenate(belief, torch.tensor([8]), observation, generator=gen)
+        below[check] = (belief["state", "position"][0, :, 1] < 0.5).float().mean().item()
+    assert below[0.2] < 0.01 and below[0.0] > 0.3
+    # saved with the model, overridable on load, bad values refused
+    model = tiny_model(observation_check=0.7, observation_check_penalty=4.0)
+    model.save(tmp_path / "m.pt")
+    loaded = LearnedPOMDPModel.load(tmp_path / "m.pt")
+    assert (loaded.observation_check, loaded.observation_check_penalty) == (0.7, 4.0)
+    assert LearnedPOMDPModel.load(tmp_path / "m.pt", observation_check=0.0).observation_check == 0.0
+    for bad in ({"observation_check": -1.0}, {"observation_check_penalty": float("nan")}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            tiny_model(**bad)
+    with pytest.raises(TypeError, match="unknown options.*likelihood_exponnet"):
+        LearnedPOMDPModel.load(tmp_path / "m.pt", likelihood_exponnet=0.5)
 
 
 def test_vopp_plans_with_the_learned_model():

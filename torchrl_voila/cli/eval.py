@@ -32,6 +32,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--likelihood-exponent", type=float, default=None,
                         help="the power beta of the tempered learned likelihood exp(l)^beta, in (0, 1] "
                              "(default: the model's, 0.3; 1 is the likelihood as trained)")
+    parser.add_argument("--observation-check", type=float, default=None,
+                        help="tolerance, in observation feature stds, beyond which a state whose f_Z "
+                             "prediction misses the observation is penalised (default: the model's; 0 turns it off)")
+    parser.add_argument("--observation-check-penalty", type=float, default=None,
+                        help="nats taken off a state that misses by twice the tolerance or more (default: the model's)")
     parser.add_argument("--workers", type=int, default=1, help="episode worker processes")
     parser.add_argument("--seed", type=int, default=0, help="seed of the first episode")
     parser.add_argument("--device", default=None, help="cpu (default) or cuda")
@@ -40,21 +45,24 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def load_learned_model(path: str, problem: str, problem_kwargs: dict, device: str | None,
-                       rejuvenation_scale: float | None = None, likelihood_exponent: float | None = None):
-    """The learned model at ``path`` with ``problem`` as its task (a picklable factory's body)."""
+                       filter_options: dict | None = None):
+    """The learned model at ``path`` with ``problem`` as its task (a picklable factory's body).
+
+    ``filter_options`` override the saved :data:`~torchrl_voila.envs.learned.FILTER_OPTIONS`.
+    """
     from torchrl_voila.envs import LearnedPOMDPModel, make_model
 
     kwargs = dict(problem_kwargs)
     if device is not None:
         kwargs.setdefault("device", device)
-    return LearnedPOMDPModel.load(path, make_model(problem, **kwargs), device=device,
-                                  rejuvenation_scale=rejuvenation_scale, likelihood_exponent=likelihood_exponent)
+    return LearnedPOMDPModel.load(path, make_model(problem, **kwargs), device=device, **(filter_options or {}))
 
 
 def run(args: argparse.Namespace) -> int:
     from torchrl_voila.cli.collect import parse_problem_args
     from torchrl_voila.data.atomic import atomic_write_json
     from torchrl_voila.envs import LearnedPOMDPModel
+    from torchrl_voila.envs.learned import FILTER_OPTIONS
     from torchrl_voila.trainers.evaluation import evaluate, summarize
 
     try:
@@ -68,15 +76,14 @@ def run(args: argparse.Namespace) -> int:
         print(f"voila eval: no learned model at {model_path}; run `voila train --out {args.run}` first",
               file=sys.stderr)
         return 2
-    if args.rejuvenation_scale is not None and not args.rejuvenation_scale >= 0:
-        print(f"voila eval: --rejuvenation-scale must be >= 0, got {args.rejuvenation_scale}", file=sys.stderr)
+    args.filter_options = {name: getattr(args, name) for name in FILTER_OPTIONS if getattr(args, name) is not None}
+    # validates the file and the flags before any episode; carries the filter's options as the
+    # workers will use them
+    try:
+        saved = LearnedPOMDPModel.load(model_path, **args.filter_options)
+    except ValueError as err:  # a flag out of range (the constructor names it)
+        print(f"voila eval: {err}", file=sys.stderr)
         return 2
-    if args.likelihood_exponent is not None and not 0 < args.likelihood_exponent <= 1:
-        print(f"voila eval: --likelihood-exponent must be in (0, 1], got {args.likelihood_exponent}", file=sys.stderr)
-        return 2
-    # validates the file before any episode; carries the filter's options as the workers will use them
-    saved = LearnedPOMDPModel.load(model_path, rejuvenation_scale=args.rejuvenation_scale,
-                                   likelihood_exponent=args.likelihood_exponent)
     recorded = saved.problem or {}
     problem = args.problem or recorded.get("name")
     if problem is None:
@@ -110,8 +117,7 @@ def run(args: argparse.Namespace) -> int:
         "problem_kwargs": problem_kwargs,
         "planner": "vopp",
         "planner_kwargs": planner_kwargs,
-        "rejuvenation_scale": saved.rejuvenation_scale,  # the values the filter used
-        "likelihood_exponent": saved.likelihood_exponent,
+        **{name: getattr(saved, name) for name in FILTER_OPTIONS},  # the values the filter used
         "seed": args.seed,
         "summary": summary,
         "episodes": [r.to_dict() for r in results],
@@ -133,6 +139,6 @@ def _evaluate(evaluate, problem, problem_kwargs, planner_kwargs, model_path, arg
         progress=not args.no_progress,
         device=args.device,
         planner_model=functools.partial(load_learned_model, str(model_path), problem, problem_kwargs, args.device,
-                                        args.rejuvenation_scale, args.likelihood_exponent),
+                                        args.filter_options),
         desc=f"VOPP + learned model on {problem}",
     )

@@ -26,7 +26,11 @@ from torch import nn
 from torchrl_voila.data.codec import SpecCodec
 from torchrl_voila.envs.model import POMDPModel
 
-__all__ = ["LearnedPOMDPModel"]
+__all__ = ["LearnedPOMDPModel", "FILTER_OPTIONS"]
+
+#: The constructor options that shape how the model weighs and moves particles (saved with
+#: the model; :meth:`LearnedPOMDPModel.load` and ``voila eval`` can override each).
+FILTER_OPTIONS = ("rejuvenation_scale", "likelihood_exponent", "observation_check", "observation_check_penalty")
 
 _NETWORKS = ("transition_generator", "observation_generator", "likelihood")
 _KIND = "learned_model"
@@ -68,6 +72,13 @@ class LearnedPOMDPModel(POMDPModel):
         likelihood_exponent: the power ``beta`` of the tempered likelihood ``exp(l)^beta``
             that weights particles in the filter, the planner's tree and rejuvenation (default
             0.3; 1 is the likelihood as trained). See :meth:`_observation_log_prob`.
+        observation_check: the tolerance of the observation check, in standard deviations of
+            each observation feature in the training data: a state whose ``f_Z`` prediction
+            ``f_Z(s', a, 0)`` misses a feature of the observation by more than this loses
+            weight (default 0: off; 1.5 is the value measured in docs/results.md). See
+            :meth:`_observation_check_penalty`.
+        observation_check_penalty: the nats a state loses when its prediction misses by twice
+            the tolerance or more (default 10; linear in between).
         device, seed: as for every model (default device: the task model's).
 
     Examples:
@@ -102,6 +113,8 @@ class LearnedPOMDPModel(POMDPModel):
         transition_residual: bool = False,
         rejuvenation_scale: float = 0.03,
         likelihood_exponent: float = 0.3,
+        observation_check: float = 0.0,
+        observation_check_penalty: float = 10.0,
         device=None,
         seed: int | None = 0,
     ) -> None:
@@ -142,6 +155,14 @@ class LearnedPOMDPModel(POMDPModel):
         if not 0 < likelihood_exponent <= 1:
             raise ValueError(f"LearnedPOMDPModel: likelihood_exponent must be in (0, 1], got {likelihood_exponent}")
         self.likelihood_exponent = float(likelihood_exponent)
+        if not observation_check >= 0:
+            raise ValueError(f"LearnedPOMDPModel: observation_check must be >= 0, got {observation_check}")
+        if not observation_check_penalty >= 0:
+            raise ValueError(
+                f"LearnedPOMDPModel: observation_check_penalty must be >= 0, got {observation_check_penalty}"
+            )
+        self.observation_check = float(observation_check)
+        self.observation_check_penalty = float(observation_check_penalty)
         self._check_network_dims()
 
     def _build_codecs(self) -> None:
@@ -242,19 +263,55 @@ class LearnedPOMDPModel(POMDPModel):
         readings differ by far more than their noise (the floors' stub rows) the learned
         evidence is still many nats and still decides. It is the usual remedy for a
         misspecified likelihood (a "power posterior"). Its cost: where ``l`` itself is too
-        flat (across a wall, docs/results.md) it weakens what evidence there is.
+        flat (across a wall, docs/results.md) it weakens what evidence there is; the
+        observation check (:meth:`_observation_check_penalty`, subtracted here) supplies
+        that evidence from ``f_Z``.
         """
         state_vector = self.state_codec.encode(next_state)
         observation_vector = self.observation_codec.encode(observation)
-        return self.likelihood_exponent * self.likelihood(state_vector, action, observation_vector).float()
+        log_w = self.likelihood_exponent * self.likelihood(state_vector, action, observation_vector).float()
+        if self.observation_check > 0:
+            log_w = log_w - self._observation_check_penalty(state_vector, action, observation_vector)
+        return log_w
+
+    def _observation_check_penalty(self, state_vector, action, observation_vector) -> torch.Tensor:
+        """``penalty * clamp(max_k |o_k - f_Z(s', a, 0)_k| / (tol * std_k) - 1, 0, 1)``, ``[N]``.
+
+        A gross-error test against the observation generator, in the spirit of approximate
+        Bayesian computation: a state is implausible if what ``f_Z`` predicts there (its
+        central sample, ``omega = 0``) is far from what was observed. Why it is needed: the
+        contrastive ``l`` is smooth over centimetres, so it cannot tell the two sides of a
+        thin wall apart (FloorPositioning: 0.5 nats between a state just above the middle
+        wall and one 2 cm below it, where the readings differ by 0.48 m and the exact
+        likelihood by 5,000 nats), while ``f_Z``, trained to regress the readings, does
+        predict the jump. ``f_Z`` is not precise enough to *be* the likelihood (between the
+        mirrored floors its errors would cost 17 nats on average, against 0.4 for ``l``), so
+        it only vetoes: within ``tol`` standard deviations it costs nothing and ``l`` alone
+        ranks the states; the penalty grows linearly to ``observation_check_penalty`` at
+        ``2 * tol``. ``tol = observation_check``; ``std_k`` the training data's, from the
+        networks' normalisers (ones if they have none).
+        """
+        n = action.shape[0]
+        centre = self.observation_generator(
+            state_vector, action, torch.zeros(n, self.observation_codec.dim, device=self.device)
+        )
+        scale = self._feature_scale(self.observation_codec.dim, (
+            (self.observation_generator, "sample_normalizer"), (self.likelihood, "observation_normalizer")))
+        excess = ((observation_vector - centre).abs() / scale).amax(-1) / self.observation_check - 1.0
+        return self.observation_check_penalty * excess.clamp(0.0, 1.0)
 
     def _state_feature_scale(self) -> torch.Tensor:
         """Per-feature standard deviation of the training states (the likelihood's statistics)."""
-        for net, attr in ((self.likelihood, "state_normalizer"), (self.transition_generator, "cond_normalizer")):
+        return self._feature_scale(self.state_codec.dim, (
+            (self.likelihood, "state_normalizer"), (self.transition_generator, "cond_normalizer")))
+
+    def _feature_scale(self, dim: int, sources) -> torch.Tensor:
+        """The first ``(network, normalizer attribute)`` of ``sources`` with a ``[dim]`` scale, else ones."""
+        for net, attr in sources:
             normalizer = getattr(net, attr, None)
-            if normalizer is not None and normalizer.scale.shape == (self.state_codec.dim,):
+            if normalizer is not None and normalizer.scale.shape == (dim,):
                 return normalizer.scale.to(self.device)
-        return torch.ones(self.state_codec.dim, device=self.device)
+        return torch.ones(dim, device=self.device)
 
     @torch.no_grad()
     def _rejuvenate(self, belief, action, observation, prior, generator):
@@ -322,6 +379,8 @@ class LearnedPOMDPModel(POMDPModel):
             "transition_residual": self.transition_residual,
             "rejuvenation_scale": self.rejuvenation_scale,
             "likelihood_exponent": self.likelihood_exponent,
+            "observation_check": self.observation_check,
+            "observation_check_penalty": self.observation_check_penalty,
         }
 
     def save(self, path: str | os.PathLike) -> None:
@@ -338,19 +397,21 @@ class LearnedPOMDPModel(POMDPModel):
         *,
         device=None,
         seed: int | None = 0,
-        rejuvenation_scale: float | None = None,
-        likelihood_exponent: float | None = None,
+        **filter_options: float | None,
     ) -> "LearnedPOMDPModel":
         """Restore a model saved by :meth:`save`.
 
         ``task_model`` defaults to the problem recorded in the file (``make_model(name, **kwargs)``).
-        ``rejuvenation_scale`` and ``likelihood_exponent`` override the saved ones (files older
-        than an option get its default: 0.03 and 0.3).
+        ``filter_options`` (any of :data:`FILTER_OPTIONS`; ``None`` keeps the file's value)
+        override the saved ones; a file older than an option gets the constructor's default.
         A damaged file raises :class:`~torchrl_voila.trainers.checkpoint.CheckpointError` naming it.
         """
         from torchrl_voila.envs.registry import make_model
         from torchrl_voila.trainers.checkpoint import CheckpointError, load_checkpoint
 
+        unknown = sorted(set(filter_options) - set(FILTER_OPTIONS))
+        if unknown:
+            raise TypeError(f"LearnedPOMDPModel.load: unknown options {unknown}; the filter's are {list(FILTER_OPTIONS)}")
         state = load_checkpoint(path, kind=_KIND)
         problem = state.get("problem")
         if task_model is None:
@@ -370,9 +431,8 @@ class LearnedPOMDPModel(POMDPModel):
             networks[name], kwargs[name] = net, entry["kwargs"]
         # Filter options: the caller's, else the file's; a file older than an option gets the
         # constructor's default (one place for it).
-        overrides = {"rejuvenation_scale": rejuvenation_scale, "likelihood_exponent": likelihood_exponent}
-        options = {name: state[name] for name in overrides if name in state}
-        options.update({name: value for name, value in overrides.items() if value is not None})
+        options = {name: state[name] for name in FILTER_OPTIONS if name in state}
+        options.update({name: value for name, value in filter_options.items() if value is not None})
         model = cls(task_model, **networks, network_kwargs=kwargs, problem=problem,
                     transition_residual=state.get("transition_residual", False), **options,
                     device=device, seed=seed)
