@@ -30,6 +30,7 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_voila.envs import LearnedPOMDPModel, make_model
+from torchrl_voila.envs.learned import FILTER_OPTIONS
 from torchrl_voila.envs.model import POMDPModel
 from torchrl_voila.modules import ParticleFilter
 
@@ -172,8 +173,7 @@ def main(argv=None) -> dict:
                  "exact-likelihood": _Hybrid(learned, exact)}[args.parts]
     out = {"model": args.run, "parts": args.parts if args.run != "exact" else "exact"}
     if args.run != "exact":
-        out["likelihood_exponent"] = learned.likelihood_exponent
-        out["observation_check"] = learned.observation_check
+        out.update({name: getattr(learned, name) for name in FILTER_OPTIONS})  # the values the filter used
     out.update(belief_drift(model, runs=args.runs, steps=args.steps, particles=args.particles, seed=args.seed,
                             walk=args.walk))
     for key, value in out.items():

@@ -377,10 +377,7 @@ class LearnedPOMDPModel(POMDPModel):
             "num_actions": self.num_actions,
             "problem": self.problem,
             "transition_residual": self.transition_residual,
-            "rejuvenation_scale": self.rejuvenation_scale,
-            "likelihood_exponent": self.likelihood_exponent,
-            "observation_check": self.observation_check,
-            "observation_check_penalty": self.observation_check_penalty,
+            **{name: getattr(self, name) for name in FILTER_OPTIONS},
         }
 
     def save(self, path: str | os.PathLike) -> None:
