@@ -91,6 +91,22 @@ def test_evaluate_is_reproducible_and_indexed_by_seed():
     assert len({r.discounted_return for r in first}) > 1
 
 
+
+def test_evaluate_keeps_completed_episodes_and_reports_new_ones():
+    kwargs = dict(planner_kwargs={"num_particles": 20}, max_steps=15, progress=False)
+    full = evaluate("tiger", "random", episodes=3, seed=5, **kwargs)
+    # A stand-in for seed 6 read back from disk: it must be returned as given, not replayed.
+    kept = EpisodeResult(6, -123.0, -123.0, 1, False, False, 0.0, 0.0)
+    reported = []
+    resumed = evaluate("tiger", "random", episodes=3, seed=5, completed=[kept], on_result=reported.append, **kwargs)
+    assert resumed[1] is kept
+    assert sorted(r.seed for r in reported) == [5, 7]
+    assert [r.discounted_return for r in (resumed[0], resumed[2])] == [full[0].discounted_return, full[2].discounted_return]
+    everything = evaluate("tiger", "random", episodes=3, seed=5, completed=full, on_result=reported.append, **kwargs)
+    assert everything == full and len(reported) == 2  # nothing left to play
+    with pytest.raises(ValueError, match=r"seeds \[9\]"):
+        evaluate("tiger", "random", episodes=3, seed=5, completed=[EpisodeResult(9, 0.0, 0.0, 1, False, False, 0.0, 0.0)])
+
 def _outcome(results):
     return [(r.seed, r.discounted_return, r.undiscounted_return, r.num_steps, r.success) for r in results]
 

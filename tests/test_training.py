@@ -267,6 +267,19 @@ def test_voila_collect_train_eval_command_line(tmp_path, capsys):
     written = json.loads((run / "eval_floor_positioning_0.01s.json").read_text())
     assert (written["rejuvenation_scale"], written["likelihood_exponent"]) == (0.03, 0.3)  # the model's own
     assert (written["observation_check"], written["observation_check_penalty"]) == (0.0, 10.0)
+    assert written["complete"] and [e["seed"] for e in written["episodes"]] == [0]
+    # --resume keeps the episode on file and plays only the missing seed
+    eval_args = ["eval", "--run", str(run), "--budget", "0.01", "--num-particles", "64",
+                 "--num-simulations", "64", "--no-progress", "--resume"]
+    capsys.readouterr()
+    assert main(eval_args + ["--episodes", "2"]) == 0
+    assert "resuming: 1 of 2 episodes" in capsys.readouterr().out
+    resumed = json.loads((run / "eval_floor_positioning_0.01s.json").read_text())
+    assert [e["seed"] for e in resumed["episodes"]] == [0, 1] and resumed["complete"]
+    assert resumed["episodes"][0] == written["episodes"][0]
+    # ... but not from a file written with other settings
+    assert main(eval_args + ["--episodes", "2", "--likelihood-exponent", "0.5"]) == 2
+    assert "likelihood_exponent differ" in capsys.readouterr().err
     assert main(["eval", "--run", str(tmp_path / "nowhere")]) == 2
     for flag, bad in (("--likelihood-exponent", "0"), ("--likelihood-exponent", "1.5"), ("--rejuvenation-scale", "-1"),
                       ("--observation-check", "-1"), ("--observation-check-penalty", "-2")):

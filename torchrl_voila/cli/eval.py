@@ -7,11 +7,16 @@ belief and heuristic); episodes run in the real problem's env through the evalua
 discounted return with 95 % CIs and writes them, with every episode, to a JSON file::
 
     voila eval --run runs/floor --problem floor_positioning --episodes 100 --budget 1.0
+
+The file is rewritten (atomically) after every finished episode with ``"complete": false``,
+so an interrupted run loses only the episodes in progress; ``--resume`` plays only the seeds
+that file lacks, provided it was written with the same settings.
 """
 from __future__ import annotations
 
 import argparse
 import functools
+import json
 import sys
 from pathlib import Path
 
@@ -40,7 +45,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=1, help="episode worker processes")
     parser.add_argument("--seed", type=int, default=0, help="seed of the first episode")
     parser.add_argument("--device", default=None, help="cpu (default) or cuda")
-    parser.add_argument("--out", default=None, help="results JSON (default RUN/eval_<problem>_<budget>s.json)")
+    parser.add_argument("--out", default=None, help="results JSON (default RUN/eval_<problem>_<budget>s.json), "
+                        "rewritten after every episode so an interrupted run keeps what it played")
+    parser.add_argument("--resume", action="store_true",
+                        help="keep the episodes already in --out (from an interrupted run of the same settings) "
+                             "and play only the missing ones")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
@@ -98,8 +107,38 @@ def run(args: argparse.Namespace) -> int:
         planner_kwargs["num_simulations"] = args.num_simulations
     if args.num_particles is not None:
         planner_kwargs["num_particles"] = args.num_particles
+    out = Path(args.out) if args.out else (model_path.parent / f"eval_{problem}_{args.budget:g}s.json")
+    settings = {
+        "model": str(model_path),
+        "problem": problem,
+        "problem_kwargs": problem_kwargs,
+        "planner": "vopp",
+        "planner_kwargs": planner_kwargs,
+        **{name: getattr(saved, name) for name in FILTER_OPTIONS},  # the values the filter used
+        "seed": args.seed,
+    }
     try:
-        results = _evaluate(evaluate, problem, problem_kwargs, planner_kwargs, model_path, args)
+        completed = _resumed_episodes(out, settings, args.seed, args.episodes) if args.resume else []
+    except ValueError as err:
+        print(f"voila eval: cannot resume: {err}", file=sys.stderr)
+        return 2
+    finished = {r.seed: r for r in completed}
+
+    def write(complete: bool) -> None:
+        episodes = [finished[s] for s in sorted(finished)]
+        atomic_write_json(out, {**settings, "complete": complete, "episodes_planned": args.episodes,
+                                "summary": summarize(episodes) if episodes else None,
+                                "episodes": [r.to_dict() for r in episodes]})
+
+    def on_result(result) -> None:
+        finished[result.seed] = result
+        write(complete=False)
+
+    if completed:
+        print(f"resuming: {len(completed)} of {args.episodes} episodes already in {out}")
+    try:
+        results = _evaluate(evaluate, problem, problem_kwargs, planner_kwargs, model_path, args,
+                            completed=completed, on_result=on_result)
     except NotImplementedError as err:  # e.g. a planner without continuous-observation support
         print(f"voila eval: VOPP cannot plan with this model: {err}", file=sys.stderr)
         return 2
@@ -110,23 +149,36 @@ def run(args: argparse.Namespace) -> int:
         f"return {summary['mean_return']:.2f} ± {summary['ci95_return']:.2f} "
         f"({summary['mean_steps']:.1f} steps per episode)"
     )
-    out = Path(args.out) if args.out else (model_path.parent / f"eval_{problem}_{args.budget:g}s.json")
-    atomic_write_json(out, {
-        "model": str(model_path),
-        "problem": problem,
-        "problem_kwargs": problem_kwargs,
-        "planner": "vopp",
-        "planner_kwargs": planner_kwargs,
-        **{name: getattr(saved, name) for name in FILTER_OPTIONS},  # the values the filter used
-        "seed": args.seed,
-        "summary": summary,
-        "episodes": [r.to_dict() for r in results],
-    })
+    write(complete=True)
     print(f"results written to {out}")
     return 0
 
 
-def _evaluate(evaluate, problem, problem_kwargs, planner_kwargs, model_path, args):
+def _resumed_episodes(out: Path, settings: dict, seed: int, episodes: int) -> list:
+    """The episodes of an earlier run's ``out`` file that this run can keep (none if no file).
+
+    Raises ValueError when the file was written with other settings (its episodes would mix
+    two experiments) or cannot be read.
+    """
+    from torchrl_voila.trainers.evaluation import EpisodeResult
+
+    if not out.is_file():
+        return []
+    try:
+        previous = json.loads(out.read_text())
+        settings = json.loads(json.dumps(settings))  # as the file holds them (tuples become lists)
+        different = sorted(key for key, value in settings.items() if previous.get(key) != value)
+        records = [EpisodeResult.from_dict(e) for e in previous["episodes"]]
+    except (json.JSONDecodeError, KeyError, TypeError) as err:
+        raise ValueError(f"{out} is not a results file of `voila eval` ({err!r})") from err
+    if different:
+        raise ValueError(f"{out} was written with other settings ({', '.join(different)} differ); "
+                         "pass another --out or drop --resume")
+    wanted = range(seed, seed + episodes)
+    return [r for r in records if r.seed in wanted]
+
+
+def _evaluate(evaluate, problem, problem_kwargs, planner_kwargs, model_path, args, completed=(), on_result=None):
     """Run the harness: the real problem's env, VOPP planning with the learned model."""
     return evaluate(
         problem,
@@ -141,4 +193,6 @@ def _evaluate(evaluate, problem, problem_kwargs, planner_kwargs, model_path, arg
         planner_model=functools.partial(load_learned_model, str(model_path), problem, problem_kwargs, args.device,
                                         args.filter_options),
         desc=f"VOPP + learned model on {problem}",
+        completed=completed,
+        on_result=on_result,
     )

@@ -26,7 +26,7 @@ import signal
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from typing import Callable, Mapping, Sequence
+from typing import Callable, Iterable, Mapping, Sequence
 
 import torch
 from tqdm.auto import tqdm
@@ -313,6 +313,8 @@ def evaluate(
     max_steps: int | None = None,
     planner_model: Callable | None = None,
     desc: str | None = None,
+    completed: Iterable[EpisodeResult] | None = None,
+    on_result: Callable[[EpisodeResult], None] | None = None,
 ) -> list[EpisodeResult]:
     """Run ``episodes`` episodes of a planner on a registered problem.
 
@@ -332,6 +334,11 @@ def evaluate(
         planner_model: zero-argument factory of the model the planner plans with (e.g. a
             learned model); default: a fresh instance of the problem's own model.
         desc: progress bar label.
+        completed: results of episodes already played (e.g. read back from an interrupted
+            run's file): their seeds are not played again and their results are returned as
+            given. Each must be one of this call's seeds.
+        on_result: called with each newly finished episode's result as it arrives (in
+            completion order, not seed order), e.g. to write partial results to disk.
 
     Returns:
         The episodes' results, in seed order.
@@ -360,27 +367,35 @@ def evaluate(
         problem_target=problem_registry._REGISTRY.get(key) if workers > 1 else None,
     )
     seeds = [int(seed) + i for i in range(episodes)]
+    done = {r.seed: r for r in (completed or ())}
+    foreign = sorted(set(done) - set(seeds))
+    if foreign:
+        raise ValueError(f"completed holds episodes of seeds {foreign}, which are not among this call's seeds "
+                         f"{seeds[0]}..{seeds[-1]}")
+    todo = [s for s in seeds if s not in done]
     label = desc if desc is not None else f"{planner if isinstance(planner, str) else getattr(planner, '__name__', 'planner')} on {problem}"
-    bar = tqdm(total=episodes, desc=label, disable=not progress, leave=False, dynamic_ncols=True)
-    results: dict[int, EpisodeResult] = {}
+    bar = tqdm(total=episodes, initial=len(done), desc=label, disable=not progress, leave=False, dynamic_ncols=True)
+    results: dict[int, EpisodeResult] = dict(done)
 
     def record(result: EpisodeResult) -> None:
         results[result.seed] = result
+        if on_result is not None:
+            on_result(result)
         bar.update(1)
         bar.set_postfix(mean_return=f"{sum(r.discounted_return for r in results.values()) / len(results):.2f}")
 
     try:
-        if workers == 1:
+        if todo and workers == 1:
             env, policy = spec.build()
-            for episode_seed in seeds:
+            for episode_seed in todo:
                 record(run_episode(env, policy, seed=episode_seed, max_steps=max_steps))
-        else:
+        elif todo:
             context = multiprocessing.get_context("spawn")
             with ProcessPoolExecutor(
-                max_workers=min(workers, episodes), mp_context=context, initializer=_worker_init,
+                max_workers=min(workers, len(todo)), mp_context=context, initializer=_worker_init,
                 initargs=(spec, os.getpid()),
             ) as pool:
-                futures = [pool.submit(_worker_episode, episode_seed) for episode_seed in seeds]
+                futures = [pool.submit(_worker_episode, episode_seed) for episode_seed in todo]
                 try:
                     for future in as_completed(futures):
                         record(future.result())
