@@ -240,3 +240,27 @@ def test_codec_encodes_an_empty_batch():
     model = make_model("floor_positioning")
     assert SpecCodec(model.observation_spec).encode(torch.zeros(0, 4)).shape == (0, 4)
     assert SpecCodec(model.state_spec).encode(model.initial_belief(3)["state"][:0]).shape == (0, 2)
+
+
+def test_collection_kwargs_shape_the_data_but_not_the_task(tmp_path):
+    folder = tmp_path / "wide"
+    wide = {"initial_x_range": [0.1, 1.9]}
+    summary = collect_transitions("floor_positioning", 256, folder, collection_kwargs=wide, **SMALL)
+    assert summary["problem_kwargs"] == {} and summary["collection_kwargs"] == wide
+    manifest = read_manifest(folder)
+    assert manifest["problem_kwargs"] == {} and manifest["collection_kwargs"] == wide
+    data = _data(folder)
+    traj = data["traj_id"].reshape(-1)
+    first = torch.tensor([int((traj == t).nonzero()[0]) for t in traj.unique()])
+    start_x = data["state", "position"][first, 0]
+    # the task's own start region is x in [0.8, 1.2]; the collection's reaches far beyond it
+    assert ((start_x < 0.8) | (start_x > 1.2)).any() and ((start_x >= 0.1) & (start_x <= 1.9)).all()
+    with pytest.raises(TransitionDataError, match="collection_kwargs"):
+        collect_transitions("floor_positioning", 512, folder, **SMALL)
+    # data sets written before the option count as collected with none
+    plain = tmp_path / "plain"
+    collect_transitions("floor_positioning", 128, plain, **SMALL)
+    record = json.loads((plain / "manifest.json").read_text())
+    del record["collection_kwargs"]
+    (plain / "manifest.json").write_text(json.dumps(record))
+    assert collect_transitions("floor_positioning", 256, plain, **SMALL)["num_transitions"] == 256

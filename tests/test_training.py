@@ -254,7 +254,9 @@ def test_voila_collect_train_eval_command_line(tmp_path, capsys):
                  "--num-layers", "1", "--num-ode-steps", "2", "--batch-size", "16", "--likelihood-batch-size", "8",
                  "--distill-noise-draws", "1", "--logger", "csv", "--no-progress"]) == 0
     assert (run / "learned_model.pt").is_file()
-    config = json.loads((run / "config.json").read_text())["config"]
+    record = json.loads((run / "config.json").read_text())
+    assert (record["problem_kwargs"], record["data_collection_kwargs"]) == ({}, {})
+    config = record["config"]
     assert (config["diffusion_steps"], config["likelihood_steps"], config["hidden_dim"]) == (2, 2, 16)
     capsys.readouterr()
     code = main(["eval", "--run", str(run), "--episodes", "1", "--budget", "0.01", "--num-particles", "64",

@@ -40,6 +40,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames-per-batch", type=int, default=4096, help="transitions per committed chunk")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--problem-arg", action="append", metavar="KEY=VALUE", help="problem constructor argument")
+    parser.add_argument("--collect-arg", action="append", metavar="KEY=VALUE",
+                        help="problem constructor argument for collection only (e.g. a wider start region: "
+                             "initial_x_range=[0.1,1.9]); not inherited by models trained on the data")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
@@ -51,6 +54,7 @@ def run(args: argparse.Namespace) -> int:
         args.transitions,
         args.out,
         problem_kwargs=parse_problem_args(args.problem_arg),
+        collection_kwargs=parse_problem_args(args.collect_arg),
         num_workers=args.workers,
         envs_per_worker=args.envs_per_worker,
         frames_per_batch=args.frames_per_batch,

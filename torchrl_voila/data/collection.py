@@ -72,12 +72,14 @@ def read_manifest(out_dir: str | os.PathLike) -> dict:
     return manifest
 
 
-def _new_manifest(problem, problem_kwargs, seed, envs_per_worker, num_workers, frames_per_batch) -> dict:
+def _new_manifest(problem, problem_kwargs, collection_kwargs, seed, envs_per_worker, num_workers,
+                  frames_per_batch) -> dict:
     return {
         "format": FORMAT,
         "version": VERSION,
         "problem": problem,
         "problem_kwargs": problem_kwargs,
+        "collection_kwargs": collection_kwargs,
         "seed": seed,
         "envs_per_worker": envs_per_worker,
         "num_workers": num_workers,
@@ -91,8 +93,11 @@ def _new_manifest(problem, problem_kwargs, seed, envs_per_worker, num_workers, f
     }
 
 
-def _check_compatible(manifest: dict, problem: str, problem_kwargs: dict, seed: int, path: Path) -> None:
-    for field, wanted in (("problem", problem), ("problem_kwargs", problem_kwargs), ("seed", seed)):
+def _check_compatible(manifest: dict, problem: str, problem_kwargs: dict, collection_kwargs: dict, seed: int,
+                      path: Path) -> None:
+    manifest = {"collection_kwargs": {}, **manifest}  # data sets from before the option collected with none
+    for field, wanted in (("problem", problem), ("problem_kwargs", problem_kwargs),
+                          ("collection_kwargs", collection_kwargs), ("seed", seed)):
         if manifest.get(field) != wanted:
             raise TransitionDataError(
                 f"{path / MANIFEST} holds a data set with {field}={manifest.get(field)!r}, but "
@@ -177,6 +182,7 @@ def collect_transitions(
     out_dir: str | os.PathLike,
     *,
     problem_kwargs: dict | None = None,
+    collection_kwargs: dict | None = None,
     num_workers: int = 1,
     envs_per_worker: int = 64,
     frames_per_batch: int = 4096,
@@ -194,7 +200,13 @@ def collect_transitions(
         problem: a registered problem name (:func:`~torchrl_voila.envs.make`).
         num_transitions: target size of the data set.
         out_dir: the data set folder (created if needed).
-        problem_kwargs: constructor arguments of the problem (JSON-serialisable).
+        problem_kwargs: constructor arguments of the problem (JSON-serialisable): the task
+            the data describe, which ``voila train`` records as the trained model's task.
+        collection_kwargs: further constructor arguments used *only while collecting*, e.g. a
+            start region wider than the task's initial belief so that a random policy covers
+            the whole world (FloorPositioning: ``{"initial_x_range": [0.1, 1.9]}``). They
+            override ``problem_kwargs`` for the collecting envs, are recorded separately in
+            the manifest, and are not inherited by a model trained on the data.
         num_workers: collector processes (``> 1`` uses ``MultiSyncCollector``).
         envs_per_worker: batch size of each worker's env (independent episodes; keep
             ``num_transitions / (envs_per_worker * num_workers)`` above the episode length so
@@ -218,11 +230,12 @@ def collect_transitions(
         >>> len(load_transitions(folder))
         64
     """
-    problem_kwargs = dict(problem_kwargs or {})
-    try:
-        json.dumps(problem_kwargs)
-    except TypeError as exc:
-        raise TypeError(f"problem_kwargs must be JSON-serialisable (they go in the manifest): {exc}") from exc
+    problem_kwargs, collection_kwargs = dict(problem_kwargs or {}), dict(collection_kwargs or {})
+    for name, kwargs in (("problem_kwargs", problem_kwargs), ("collection_kwargs", collection_kwargs)):
+        try:
+            json.dumps(kwargs)
+        except TypeError as exc:
+            raise TypeError(f"{name} must be JSON-serialisable (they go in the manifest): {exc}") from exc
     for name, value in (("num_transitions", num_transitions), ("num_workers", num_workers),
                         ("envs_per_worker", envs_per_worker), ("frames_per_batch", frames_per_batch)):
         if not isinstance(value, int) or value < 1:
@@ -236,9 +249,10 @@ def collect_transitions(
     out_dir.mkdir(parents=True, exist_ok=True)
     if (out_dir / MANIFEST).exists():
         manifest = read_manifest(out_dir)
-        _check_compatible(manifest, problem, problem_kwargs, seed, out_dir)
+        _check_compatible(manifest, problem, problem_kwargs, collection_kwargs, seed, out_dir)
     else:
-        manifest = _new_manifest(problem, problem_kwargs, seed, envs_per_worker, num_workers, frames_per_batch)
+        manifest = _new_manifest(problem, problem_kwargs, collection_kwargs, seed, envs_per_worker, num_workers,
+                                 frames_per_batch)
     _remove_debris(out_dir, manifest)
 
     committed = manifest["num_transitions"]
@@ -253,7 +267,7 @@ def collect_transitions(
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(segment_seed)  # RandomPolicy draws from the global RNG
             collector = _build_collector(
-                problem, problem_kwargs, envs_per_worker, num_workers, frames_per_batch,
+                problem, {**problem_kwargs, **collection_kwargs}, envs_per_worker, num_workers, frames_per_batch,
                 total_frames=-(-missing // frames_per_batch) * frames_per_batch, seed=segment_seed,
             )
             manifest["num_segments"] = segment + 1
@@ -341,6 +355,7 @@ def summarize_transitions(out_dir: str | os.PathLike) -> dict[str, Any]:
     summary: dict[str, Any] = {
         "problem": manifest["problem"],
         "problem_kwargs": manifest["problem_kwargs"],
+        "collection_kwargs": manifest.get("collection_kwargs", {}),
         "seed": manifest["seed"],
         "num_transitions": manifest["num_transitions"],
         "num_chunks": len(manifest["chunks"]),
@@ -373,6 +388,9 @@ def format_summary(summary: dict) -> str:
         f"{summary.get('num_truncated', 0)} truncated) in {summary['num_chunks']} chunks",
         f"wall time {summary['wall_time_s']:.1f} s ({summary['transitions_per_s']} transitions/s)",
     ]
+    if summary.get("collection_kwargs"):
+        lines.insert(1, f"collected with {summary['collection_kwargs']} (collection only; the task keeps "
+                        f"{summary['problem_kwargs']})")
     for key, layout in (summary["keys"] or {}).items():
         lines.append(f"  {key:<22} {layout['dtype']:<8} {layout['shape']}")
     return "\n".join(lines)

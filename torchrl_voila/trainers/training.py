@@ -99,7 +99,8 @@ def _check_run_config(run: _RunState, record: dict, resume: bool) -> None:
             previous = json.loads(path.read_text())
         except ValueError as exc:
             raise CheckpointError(f"corrupt run config {path}: {exc}") from exc
-        for field in ("problem", "problem_kwargs", "data_num_transitions", "data_seed"):
+        previous.setdefault("data_collection_kwargs", {})  # runs from before the option
+        for field in ("problem", "problem_kwargs", "data_collection_kwargs", "data_num_transitions", "data_seed"):
             if previous.get(field) != record[field]:
                 raise ValueError(
                     f"{run.dir} was trained on data with {field}={previous.get(field)!r}, but the data given "
@@ -156,6 +157,7 @@ def train_voila(
         "data_dir": str(data_dir.resolve()),
         "problem": manifest["problem"],
         "problem_kwargs": manifest["problem_kwargs"],
+        "data_collection_kwargs": manifest.get("collection_kwargs", {}),
         "data_num_transitions": manifest["num_transitions"],
         "data_seed": manifest["seed"],
         "config": dataclasses.asdict(config),
