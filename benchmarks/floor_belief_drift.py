@@ -30,7 +30,7 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_voila.envs import LearnedPOMDPModel, make_model
-from torchrl_voila.envs.learned import FILTER_OPTIONS
+from torchrl_voila.envs.learned import INFERENCE_OPTIONS
 from torchrl_voila.envs.model import POMDPModel
 from torchrl_voila.modules import ParticleFilter
 
@@ -151,6 +151,8 @@ def main(argv=None) -> dict:
                         help="a learned model's likelihood tempering beta (default: the model's; 1 = untempered)")
     parser.add_argument("--observation-check", type=float, default=None,
                         help="a learned model's f_Z consistency tolerance in feature stds (default: the model's; 0 = off)")
+    parser.add_argument("--transition-temperature", type=float, default=None,
+                        help="scale of f_T's noise (default: the model's; 0 = deterministic)")
     parser.add_argument("--runs", type=int, default=20)
     parser.add_argument("--steps", type=int, default=20)
     parser.add_argument("--walk", default="random", choices=WALKS,
@@ -167,13 +169,14 @@ def main(argv=None) -> dict:
     else:
         path = args.run if args.run.endswith(".pt") else f"{args.run}/learned_model.pt"
         learned = LearnedPOMDPModel.load(path, likelihood_exponent=args.likelihood_exponent,
-                                         observation_check=args.observation_check)
+                                         observation_check=args.observation_check,
+                                         transition_temperature=args.transition_temperature)
         exact = make_model("floor_positioning")
         model = {"learned": learned, "exact-transition": _Hybrid(exact, learned),
                  "exact-likelihood": _Hybrid(learned, exact)}[args.parts]
     out = {"model": args.run, "parts": args.parts if args.run != "exact" else "exact"}
     if args.run != "exact":
-        out.update({name: getattr(learned, name) for name in FILTER_OPTIONS})  # the values the filter used
+        out.update({name: getattr(learned, name) for name in INFERENCE_OPTIONS})  # the values the filter used
     out.update(belief_drift(model, runs=args.runs, steps=args.steps, particles=args.particles, seed=args.seed,
                             walk=args.walk))
     for key, value in out.items():

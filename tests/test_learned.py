@@ -1,6 +1,8 @@
 """LearnedPOMDPModel: the model contract with (untrained) tiny networks."""
 from __future__ import annotations
 
+import json
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -312,6 +314,33 @@ def test_observation_check_penalises_states_whose_f_z_prediction_misses(tmp_path
         LearnedPOMDPModel.load(tmp_path / "m.pt", likelihood_exponnet=0.5)
 
 
+
+def test_transition_temperature_scales_f_t_noise(tmp_path):
+    n = 64
+    td = tiny_model().initial_belief(n, generator=torch.Generator().manual_seed(0))
+    td["action"] = torch.arange(n) % 9
+    steps = {}
+    for tau in (1.0, 0.5, 0.0):
+        model = tiny_model(transition_temperature=tau)
+        steps[tau] = [model.step(td.clone(), generator=torch.Generator().manual_seed(k))["next"] for k in (1, 2)]
+        # exactly s' = f_T(s, a, tau * omega), with omega the first draw from the generator
+        omega = torch.randn(n, 2, generator=torch.Generator().manual_seed(1))
+        expected = model.state_codec.decode(
+            model.transition_generator(model.state_codec.encode(td["state"]), td["action"], tau * omega))
+        assert torch.allclose(steps[tau][0]["state", "position"], expected["position"])
+    # tau = 0: the same transition whatever the noise, while observations stay random
+    deterministic = steps[0.0]
+    assert torch.equal(deterministic[0]["state", "position"], deterministic[1]["state", "position"])
+    assert not torch.equal(deterministic[0]["observation"], deterministic[1]["observation"])
+    assert not torch.equal(steps[1.0][0]["state", "position"], steps[1.0][1]["state", "position"])
+    # saved with the model, overridable on load, bad values refused
+    tiny_model(transition_temperature=0.25).save(tmp_path / "m.pt")
+    assert LearnedPOMDPModel.load(tmp_path / "m.pt").transition_temperature == 0.25
+    assert LearnedPOMDPModel.load(tmp_path / "m.pt", transition_temperature=1.0).transition_temperature == 1.0
+    for bad in (-0.1, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="transition_temperature"):
+            tiny_model(transition_temperature=bad)
+
 def test_vopp_plans_with_the_learned_model():
     planners = pytest.importorskip("torchrl_voila.planners")
     if not hasattr(planners, "VOPPPlanner"):
@@ -419,3 +448,39 @@ def test_floor_belief_drift_benchmark_flags_spurious_floor_evidence(tmp_path):
     out = script.main(["--run", str(path), "--runs", "2", "--steps", "2", "--particles", "64",
                        "--json", str(tmp_path / "drift.json")])
     assert out["runs"] == 2 and (tmp_path / "drift.json").exists()
+
+
+class _ResidualMove(torch.nn.Module):
+    """``f_T`` as a residual: every action moves its full step (walls ignored), or nothing."""
+
+    def __init__(self, moves: bool):
+        super().__init__()
+        self.moves = moves
+
+    def forward(self, cond, action, noise):
+        from torchrl_voila.envs.problems.floor_positioning import _DIRECTIONS
+
+        step = 0.05 * torch.tensor(_DIRECTIONS, dtype=cond.dtype)[action]
+        return step if self.moves else torch.zeros_like(step)
+
+
+def test_wall_leak_benchmark_counts_crossings(tmp_path):
+    script = _benchmark_script("floor_wall_leaks")
+    observe, like = Generator(**KWARGS["observation_generator"]), LikelihoodModel(**KWARGS["likelihood"])
+    rows = {}
+    for moves in (True, False):
+        model = LearnedPOMDPModel(FloorPositioning(seed=0), _ResidualMove(moves), observe, like,
+                                  transition_residual=True, transition_temperature=0.5)
+        rows[moves] = script.leaks(model, pushes=200, temperatures=[1.0, 0.0])
+        assert model.transition_temperature == 0.5  # restored
+    assert len(rows[True]) == len(script.PUSHES)
+    for walks, stays in zip(rows[True], rows[False]):
+        assert walks["blocked_by_the_true_model"] == 1.0  # every push is into a wall
+        for tau in ("1", "0"):
+            assert walks["learned"][tau] == {"crossed": 1.0, "moved": 1.0}  # a 5 cm step from <= 2 cm crosses
+            assert stays["learned"][tau] == {"crossed": 0.0, "moved": 0.0}
+    path = tmp_path / "learned_model.pt"
+    tiny_model().save(path)
+    assert script.main(["--run", str(path), "--pushes", "50", "--json", str(tmp_path / "leaks.json")]) == 0
+    written = json.loads((tmp_path / "leaks.json").read_text())
+    assert [r["push"] for r in written["rows"]] == [p[0] for p in script.PUSHES]

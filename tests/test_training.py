@@ -269,6 +269,7 @@ def test_voila_collect_train_eval_command_line(tmp_path, capsys):
     written = json.loads((run / "eval_floor_positioning_0.01s.json").read_text())
     assert (written["rejuvenation_scale"], written["likelihood_exponent"]) == (0.03, 0.3)  # the model's own
     assert (written["observation_check"], written["observation_check_penalty"]) == (0.0, 10.0)
+    assert written["transition_temperature"] == 1.0
     assert written["complete"] and [e["seed"] for e in written["episodes"]] == [0]
     # --resume keeps the episode on file and plays only the missing seed
     eval_args = ["eval", "--run", str(run), "--budget", "0.01", "--num-particles", "64",
@@ -284,7 +285,8 @@ def test_voila_collect_train_eval_command_line(tmp_path, capsys):
     assert "likelihood_exponent differ" in capsys.readouterr().err
     assert main(["eval", "--run", str(tmp_path / "nowhere")]) == 2
     for flag, bad in (("--likelihood-exponent", "0"), ("--likelihood-exponent", "1.5"), ("--rejuvenation-scale", "-1"),
-                      ("--observation-check", "-1"), ("--observation-check-penalty", "-2")):
+                      ("--observation-check", "-1"), ("--observation-check-penalty", "-2"),
+                      ("--transition-temperature", "2")):
         capsys.readouterr()
         assert main(["eval", "--run", str(run), flag, bad]) == 2
         assert flag.lstrip("-").replace("-", "_") in capsys.readouterr().err

@@ -42,6 +42,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "prediction misses the observation is penalised (default: the model's; 0 turns it off)")
     parser.add_argument("--observation-check-penalty", type=float, default=None,
                         help="nats taken off a state that misses by twice the tolerance or more (default: the model's)")
+    parser.add_argument("--transition-temperature", type=float, default=None,
+                        help="scale of f_T's noise in [0, 1] (default: the model's, 1; 0 draws the central, "
+                             "deterministic transition)")
     parser.add_argument("--workers", type=int, default=1, help="episode worker processes")
     parser.add_argument("--seed", type=int, default=0, help="seed of the first episode")
     parser.add_argument("--device", default=None, help="cpu (default) or cuda")
@@ -54,24 +57,24 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def load_learned_model(path: str, problem: str, problem_kwargs: dict, device: str | None,
-                       filter_options: dict | None = None):
+                       inference_options: dict | None = None):
     """The learned model at ``path`` with ``problem`` as its task (a picklable factory's body).
 
-    ``filter_options`` override the saved :data:`~torchrl_voila.envs.learned.FILTER_OPTIONS`.
+    ``inference_options`` override the saved :data:`~torchrl_voila.envs.learned.INFERENCE_OPTIONS`.
     """
     from torchrl_voila.envs import LearnedPOMDPModel, make_model
 
     kwargs = dict(problem_kwargs)
     if device is not None:
         kwargs.setdefault("device", device)
-    return LearnedPOMDPModel.load(path, make_model(problem, **kwargs), device=device, **(filter_options or {}))
+    return LearnedPOMDPModel.load(path, make_model(problem, **kwargs), device=device, **(inference_options or {}))
 
 
 def run(args: argparse.Namespace) -> int:
     from torchrl_voila.cli.collect import parse_problem_args
     from torchrl_voila.data.atomic import atomic_write_json
     from torchrl_voila.envs import LearnedPOMDPModel
-    from torchrl_voila.envs.learned import FILTER_OPTIONS
+    from torchrl_voila.envs.learned import INFERENCE_OPTIONS
     from torchrl_voila.trainers.evaluation import evaluate, summarize
 
     try:
@@ -85,11 +88,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"voila eval: no learned model at {model_path}; run `voila train --out {args.run}` first",
               file=sys.stderr)
         return 2
-    args.filter_options = {name: getattr(args, name) for name in FILTER_OPTIONS if getattr(args, name) is not None}
+    args.inference_options = {name: getattr(args, name) for name in INFERENCE_OPTIONS if getattr(args, name) is not None}
     # validates the file and the flags before any episode; carries the filter's options as the
     # workers will use them
     try:
-        saved = LearnedPOMDPModel.load(model_path, **args.filter_options)
+        saved = LearnedPOMDPModel.load(model_path, **args.inference_options)
     except ValueError as err:  # a flag out of range (the constructor names it)
         print(f"voila eval: {err}", file=sys.stderr)
         return 2
@@ -114,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
         "problem_kwargs": problem_kwargs,
         "planner": "vopp",
         "planner_kwargs": planner_kwargs,
-        **{name: getattr(saved, name) for name in FILTER_OPTIONS},  # the values the filter used
+        **{name: getattr(saved, name) for name in INFERENCE_OPTIONS},  # the values the filter used
         "seed": args.seed,
     }
     try:
@@ -191,7 +194,7 @@ def _evaluate(evaluate, problem, problem_kwargs, planner_kwargs, model_path, arg
         progress=not args.no_progress,
         device=args.device,
         planner_model=functools.partial(load_learned_model, str(model_path), problem, problem_kwargs, args.device,
-                                        args.filter_options),
+                                        args.inference_options),
         desc=f"VOPP + learned model on {problem}",
         completed=completed,
         on_result=on_result,

@@ -26,11 +26,13 @@ from torch import nn
 from torchrl_voila.data.codec import SpecCodec
 from torchrl_voila.envs.model import POMDPModel
 
-__all__ = ["LearnedPOMDPModel", "FILTER_OPTIONS"]
+__all__ = ["LearnedPOMDPModel", "INFERENCE_OPTIONS"]
 
-#: The constructor options that shape how the model weighs and moves particles (saved with
-#: the model; :meth:`LearnedPOMDPModel.load` and ``voila eval`` can override each).
-FILTER_OPTIONS = ("rejuvenation_scale", "likelihood_exponent", "observation_check", "observation_check_penalty")
+#: The constructor options that shape how the trained networks are used: how the model draws
+#: transitions and how it weighs and moves particles (saved with the model;
+#: :meth:`LearnedPOMDPModel.load` and ``voila eval`` can override each).
+INFERENCE_OPTIONS = ("rejuvenation_scale", "likelihood_exponent", "observation_check", "observation_check_penalty",
+                     "transition_temperature")
 
 _NETWORKS = ("transition_generator", "observation_generator", "likelihood")
 _KIND = "learned_model"
@@ -79,6 +81,14 @@ class LearnedPOMDPModel(POMDPModel):
             :meth:`_observation_check_penalty`.
         observation_check_penalty: the nats a state loses when its prediction misses by twice
             the tolerance or more (default 10; linear in between).
+        transition_temperature: the scale ``tau`` of ``f_T``'s noise, ``s' = f_T(s, a, tau *
+            omega)`` with ``omega ~ N(0, I)`` (default 1: the learned distribution; 0: its
+            central sample, a deterministic transition). In [0, 1]. Why lower it: where the
+            learned transition is wrong with a small probability (a move through a wall it
+            lets through for a few percent of the noise draws), a planner learns that
+            *repeating* the move eventually succeeds, and pushes into the wall for the rest
+            of the episode; with ``tau = 0`` such a move fails every time from the same
+            state. Use it for systems known to be (nearly) deterministic.
         device, seed: as for every model (default device: the task model's).
 
     Examples:
@@ -115,6 +125,7 @@ class LearnedPOMDPModel(POMDPModel):
         likelihood_exponent: float = 0.3,
         observation_check: float = 0.0,
         observation_check_penalty: float = 10.0,
+        transition_temperature: float = 1.0,
         device=None,
         seed: int | None = 0,
     ) -> None:
@@ -163,6 +174,9 @@ class LearnedPOMDPModel(POMDPModel):
             )
         self.observation_check = float(observation_check)
         self.observation_check_penalty = float(observation_check_penalty)
+        if not 0 <= transition_temperature <= 1:
+            raise ValueError(f"LearnedPOMDPModel: transition_temperature must be in [0, 1], got {transition_temperature}")
+        self.transition_temperature = float(transition_temperature)
         self._check_network_dims()
 
     def _build_codecs(self) -> None:
@@ -231,6 +245,8 @@ class LearnedPOMDPModel(POMDPModel):
         n = action.shape[0]
         state_vector = self.state_codec.encode(state)
         omega_t = self._noise(n, self.state_codec.dim, generator)
+        if self.transition_temperature != 1.0:
+            omega_t = omega_t * self.transition_temperature
         next_vector = self.transition_generator(state_vector, action, omega_t)  # s' = f_T(s, a, omega_T)
         if self.transition_residual:  # f_T gave the step s' - s
             next_vector = state_vector + next_vector
@@ -377,7 +393,7 @@ class LearnedPOMDPModel(POMDPModel):
             "num_actions": self.num_actions,
             "problem": self.problem,
             "transition_residual": self.transition_residual,
-            **{name: getattr(self, name) for name in FILTER_OPTIONS},
+            **{name: getattr(self, name) for name in INFERENCE_OPTIONS},
         }
 
     def save(self, path: str | os.PathLike) -> None:
@@ -394,21 +410,21 @@ class LearnedPOMDPModel(POMDPModel):
         *,
         device=None,
         seed: int | None = 0,
-        **filter_options: float | None,
+        **inference_options: float | None,
     ) -> "LearnedPOMDPModel":
         """Restore a model saved by :meth:`save`.
 
         ``task_model`` defaults to the problem recorded in the file (``make_model(name, **kwargs)``).
-        ``filter_options`` (any of :data:`FILTER_OPTIONS`; ``None`` keeps the file's value)
+        ``inference_options`` (any of :data:`INFERENCE_OPTIONS`; ``None`` keeps the file's value)
         override the saved ones; a file older than an option gets the constructor's default.
         A damaged file raises :class:`~torchrl_voila.trainers.checkpoint.CheckpointError` naming it.
         """
         from torchrl_voila.envs.registry import make_model
         from torchrl_voila.trainers.checkpoint import CheckpointError, load_checkpoint
 
-        unknown = sorted(set(filter_options) - set(FILTER_OPTIONS))
+        unknown = sorted(set(inference_options) - set(INFERENCE_OPTIONS))
         if unknown:
-            raise TypeError(f"LearnedPOMDPModel.load: unknown options {unknown}; the filter's are {list(FILTER_OPTIONS)}")
+            raise TypeError(f"LearnedPOMDPModel.load: unknown options {unknown}; the inference options are {list(INFERENCE_OPTIONS)}")
         state = load_checkpoint(path, kind=_KIND)
         problem = state.get("problem")
         if task_model is None:
@@ -428,8 +444,8 @@ class LearnedPOMDPModel(POMDPModel):
             networks[name], kwargs[name] = net, entry["kwargs"]
         # Filter options: the caller's, else the file's; a file older than an option gets the
         # constructor's default (one place for it).
-        options = {name: state[name] for name in FILTER_OPTIONS if name in state}
-        options.update({name: value for name, value in filter_options.items() if value is not None})
+        options = {name: state[name] for name in INFERENCE_OPTIONS if name in state}
+        options.update({name: value for name, value in inference_options.items() if value is not None})
         model = cls(task_model, **networks, network_kwargs=kwargs, problem=problem,
                     transition_residual=state.get("transition_residual", False), **options,
                     device=device, seed=seed)
