@@ -172,7 +172,7 @@ def _resumed_episodes(out: Path, settings: dict, seed: int, episodes: int) -> li
         settings = json.loads(json.dumps(settings))  # as the file holds them (tuples become lists)
         different = sorted(key for key, value in settings.items() if previous.get(key) != value)
         records = [EpisodeResult.from_dict(e) for e in previous["episodes"]]
-    except (json.JSONDecodeError, KeyError, TypeError) as err:
+    except (json.JSONDecodeError, KeyError, TypeError, AttributeError) as err:
         raise ValueError(f"{out} is not a results file of `voila eval` ({err!r})") from err
     if different:
         raise ValueError(f"{out} was written with other settings ({', '.join(different)} differ); "
