@@ -290,3 +290,20 @@ def test_voila_collect_train_eval_command_line(tmp_path, capsys):
         capsys.readouterr()
         assert main(["eval", "--run", str(run), flag, bad]) == 2
         assert flag.lstrip("-").replace("-", "_") in capsys.readouterr().err
+
+
+def test_generators_can_have_their_own_width_and_fourier_scale():
+    from torchrl_voila.trainers.config import build_networks
+
+    plain = build_networks(2, 4, 9, TINY)
+    own = build_networks(2, 4, 9, dataclasses.replace(TINY, generator_fourier_scale=2.5, generator_hidden_dim=24))
+    for name in ("transition_generator", "observation_generator"):
+        net, kwargs = own[name]
+        assert (kwargs["hidden_dim"], kwargs["fourier_scale"]) == (24, 2.5)
+        assert plain[name][1]["hidden_dim"] == TINY.hidden_dim
+        assert plain[name][1]["fourier_scale"] == TINY.sampler_fourier_scale
+    for name in ("transition_denoiser", "observation_denoiser", "likelihood"):  # the teachers and l keep theirs
+        assert own[name][1] == plain[name][1]
+    for bad in (dict(generator_fourier_scale=0.0), dict(generator_hidden_dim=0)):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            dataclasses.replace(TINY, **bad).validate()
