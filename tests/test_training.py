@@ -292,18 +292,17 @@ def test_voila_collect_train_eval_command_line(tmp_path, capsys):
         assert flag.lstrip("-").replace("-", "_") in capsys.readouterr().err
 
 
-def test_generators_can_have_their_own_width_and_fourier_scale():
+def test_generators_can_have_their_own_width():
     from torchrl_voila.trainers.config import build_networks
 
     plain = build_networks(2, 4, 9, TINY)
-    own = build_networks(2, 4, 9, dataclasses.replace(TINY, generator_fourier_scale=2.5, generator_hidden_dim=24))
+    own = build_networks(2, 4, 9, dataclasses.replace(TINY, generator_hidden_dim=24))
     for name in ("transition_generator", "observation_generator"):
         net, kwargs = own[name]
-        assert (kwargs["hidden_dim"], kwargs["fourier_scale"]) == (24, 2.5)
+        assert kwargs["hidden_dim"] == 24 and any(p.shape[0] == 24 for p in net.parameters())
         assert plain[name][1]["hidden_dim"] == TINY.hidden_dim
-        assert plain[name][1]["fourier_scale"] == TINY.sampler_fourier_scale
+        assert dict(kwargs, hidden_dim=TINY.hidden_dim) == plain[name][1]
     for name in ("transition_denoiser", "observation_denoiser", "likelihood"):  # the teachers and l keep theirs
         assert own[name][1] == plain[name][1]
-    for bad in (dict(generator_fourier_scale=0.0), dict(generator_hidden_dim=0)):
-        with pytest.raises(ValueError, match=next(iter(bad))):
-            dataclasses.replace(TINY, **bad).validate()
+    with pytest.raises(ValueError, match="generator_hidden_dim"):
+        dataclasses.replace(TINY, generator_hidden_dim=0).validate()

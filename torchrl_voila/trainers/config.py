@@ -16,7 +16,7 @@ STAGE_NETWORKS = {
 ARCHITECTURE_FIELDS = (
     "hidden_dim", "num_layers", "seed", "num_ode_steps", "distill_noise_draws", "transition_residual",
     "likelihood_fourier_features", "likelihood_fourier_scale", "likelihood_ensemble", "sampler_fourier_features",
-    "sampler_fourier_scale", "generator_fourier_scale", "generator_hidden_dim",
+    "sampler_fourier_scale", "generator_hidden_dim",
 )
 
 
@@ -54,11 +54,9 @@ class TrainingConfig:
     #: moves f_T's teacher gets right: scale 5 -> 0.69, 2.5 -> 0.81, 0.6 -> 0.90; none: 0.77)
     sampler_fourier_features: int = 32
     sampler_fourier_scale: float = 0.6
-    #: the distilled generators' own Fourier scale and width (None: the samplers' scale and
-    #: ``hidden_dim``). The teacher runs ``num_ode_steps`` evaluations and can refine a sharp
-    #: wall; a one-pass student at the teacher's low frequencies smooths it
-    #: (benchmarks/floor_wall_leaks.py: the teacher lets far fewer stub pushes through)
-    generator_fourier_scale: float | None = None
+    #: the distilled generators' own width (None: ``hidden_dim``). The teacher runs
+    #: ``num_ode_steps`` evaluations and can refine a sharp wall; a one-pass student needs
+    #: capacity or steps to match it (docs/results.md, "Distillation and walls")
     generator_hidden_dim: int | None = None
     learning_rate: float = 1e-3
     #: ``"cosine"`` (decay to ``lr_final_fraction * learning_rate`` over each stage) or ``"constant"``
@@ -104,8 +102,6 @@ class TrainingConfig:
         for field in ("sampler_fourier_scale", "likelihood_fourier_scale", "learning_rate"):
             if not getattr(self, field) > 0:
                 raise ValueError(f"{field} must be positive, got {getattr(self, field)}")
-        if self.generator_fourier_scale is not None and not self.generator_fourier_scale > 0:
-            raise ValueError(f"generator_fourier_scale must be positive or None, got {self.generator_fourier_scale}")
         if self.generator_hidden_dim is not None and int(self.generator_hidden_dim) < 1:
             raise ValueError(f"generator_hidden_dim must be >= 1 or None, got {self.generator_hidden_dim}")
         if self.lr_schedule not in ("cosine", "constant"):
@@ -124,8 +120,6 @@ def build_networks(state_dim: int, observation_dim: int, num_actions: int, confi
     sampler = dict(cond_dim=state_dim, cond_fourier_features=config.sampler_fourier_features,
                    fourier_scale=config.sampler_fourier_scale)
     student = dict(sampler)
-    if config.generator_fourier_scale is not None:
-        student["fourier_scale"] = config.generator_fourier_scale
     if config.generator_hidden_dim is not None:
         student["hidden_dim"] = int(config.generator_hidden_dim)
     specs = {
