@@ -179,7 +179,7 @@ def test_load_transitions_buffer_samples_with_its_generator(tmp_path):
 def test_multi_worker_collection(tmp_path):
     summary = collect_transitions(
         "floor_positioning", 256, tmp_path / "ds", num_workers=2, envs_per_worker=4, frames_per_batch=64,
-        progress=False, verbose=False,
+        progress=False, verbose=False, collection_kwargs={},  # the task's start: no episode ends this soon
     )
     data = _data(tmp_path / "ds")
     assert data.batch_size == (256,) and summary["num_workers"] == 2
@@ -242,6 +242,14 @@ def test_codec_encodes_an_empty_batch():
     assert SpecCodec(model.state_spec).encode(model.initial_belief(3)["state"][:0]).shape == (0, 2)
 
 
+def _start_x(folder) -> torch.Tensor:
+    """x of each episode's first recorded state."""
+    data = _data(folder)
+    traj = data["traj_id"].reshape(-1)
+    first = torch.tensor([int((traj == t).nonzero()[0]) for t in traj.unique()])
+    return data["state", "position"][first, 0]
+
+
 def test_collection_kwargs_shape_the_data_but_not_the_task(tmp_path):
     folder = tmp_path / "wide"
     wide = {"initial_x_range": [0.1, 1.9]}
@@ -249,14 +257,20 @@ def test_collection_kwargs_shape_the_data_but_not_the_task(tmp_path):
     assert summary["problem_kwargs"] == {} and summary["collection_kwargs"] == wide
     manifest = read_manifest(folder)
     assert manifest["problem_kwargs"] == {} and manifest["collection_kwargs"] == wide
-    data = _data(folder)
-    traj = data["traj_id"].reshape(-1)
-    first = torch.tensor([int((traj == t).nonzero()[0]) for t in traj.unique()])
-    start_x = data["state", "position"][first, 0]
+    start_x = _start_x(folder)
     # the task's own start region is x in [0.8, 1.2]; the collection's reaches far beyond it
     assert ((start_x < 0.8) | (start_x > 1.2)).any() and ((start_x >= 0.1) & (start_x <= 1.9)).all()
     with pytest.raises(TransitionDataError, match="collection_kwargs"):
-        collect_transitions("floor_positioning", 512, folder, **SMALL)
+        collect_transitions("floor_positioning", 512, folder, collection_kwargs={}, **SMALL)
+    # by default a resumed data set keeps its own, and a new one takes the problem's exploration start
+    assert collect_transitions("floor_positioning", 384, folder, **SMALL)["collection_kwargs"] == wide
+    fresh = collect_transitions("floor_positioning", 128, tmp_path / "default", **SMALL)
+    assert fresh["collection_kwargs"] == {"initial_x_range": [0.1, 1.9], "initial_y_range": [0.02, 0.48]}
+    assert fresh["problem_kwargs"] == {}
+    task_start = collect_transitions("floor_positioning", 128, tmp_path / "task", collection_kwargs={}, **SMALL)
+    assert task_start["collection_kwargs"] == {}
+    start_x = _start_x(tmp_path / "task")
+    assert ((start_x >= 0.8) & (start_x <= 1.2)).all()
     # data sets written before the option count as collected with none
     plain = tmp_path / "plain"
     collect_transitions("floor_positioning", 128, plain, **SMALL)

@@ -255,7 +255,9 @@ def test_voila_collect_train_eval_command_line(tmp_path, capsys):
                  "--distill-noise-draws", "1", "--logger", "csv", "--no-progress"]) == 0
     assert (run / "learned_model.pt").is_file()
     record = json.loads((run / "config.json").read_text())
-    assert (record["problem_kwargs"], record["data_collection_kwargs"]) == ({}, {})
+    # the problem's exploration start is the data's, not the trained model's task
+    assert record["problem_kwargs"] == {} and record["data_collection_kwargs"]["initial_x_range"] == [0.1, 1.9]
+    assert LearnedPOMDPModel.load(run / "learned_model.pt").problem == {"name": "floor_positioning", "kwargs": {}}
     config = record["config"]
     assert (config["diffusion_steps"], config["likelihood_steps"], config["hidden_dim"]) == (2, 2, 16)
     capsys.readouterr()
@@ -283,6 +285,19 @@ def test_voila_collect_train_eval_command_line(tmp_path, capsys):
     # ... but not from a file written with other settings
     assert main(eval_args + ["--episodes", "2", "--likelihood-exponent", "0.5"]) == 2
     assert "likelihood_exponent differ" in capsys.readouterr().err
+    # the wall-leak benchmark reads the run folder, teacher included
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "floor_wall_leaks.py"
+    spec = importlib.util.spec_from_file_location("floor_wall_leaks", path)
+    leaks = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(leaks)
+    assert leaks.main(["--run", str(run), "--pushes", "20", "--ode-steps", "2", "--temperatures", "0",
+                       "--json", str(tmp_path / "leaks.json")]) == 0
+    rows = json.loads((tmp_path / "leaks.json").read_text())["rows"]
+    assert len(rows) == len(leaks.PUSHES) and all(set(r["teacher"]) == {"0"} for r in rows)
+    assert all(0.0 <= r["teacher"]["0"]["crossed"] <= 1.0 for r in rows)
     assert main(["eval", "--run", str(tmp_path / "nowhere")]) == 2
     for flag, bad in (("--likelihood-exponent", "0"), ("--likelihood-exponent", "1.5"), ("--rejuvenation-scale", "-1"),
                       ("--observation-check", "-1"), ("--observation-check-penalty", "-2"),

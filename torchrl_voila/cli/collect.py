@@ -40,9 +40,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames-per-batch", type=int, default=4096, help="transitions per committed chunk")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--problem-arg", action="append", metavar="KEY=VALUE", help="problem constructor argument")
-    parser.add_argument("--collect-arg", action="append", metavar="KEY=VALUE",
-                        help="problem constructor argument for collection only (e.g. a wider start region: "
-                             "initial_x_range=[0.1,1.9]); not inherited by models trained on the data")
+    start = parser.add_mutually_exclusive_group()
+    start.add_argument("--collect-arg", action="append", metavar="KEY=VALUE",
+                        help="problem constructor argument for collection only (e.g. a start region: "
+                             "initial_x_range=[0.1,1.9]); not inherited by models trained on the data "
+                             "(default: the problem's exploration_kwargs, or the data set's own when resuming)")
+    start.add_argument("--task-start", action="store_true",
+                        help="collect from the task's own initial belief instead of the problem's exploration start")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
@@ -54,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
         args.transitions,
         args.out,
         problem_kwargs=parse_problem_args(args.problem_arg),
-        collection_kwargs=parse_problem_args(args.collect_arg),
+        collection_kwargs={} if args.task_start else (parse_problem_args(args.collect_arg) if args.collect_arg else None),
         num_workers=args.workers,
         envs_per_worker=args.envs_per_worker,
         frames_per_batch=args.frames_per_batch,

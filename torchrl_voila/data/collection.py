@@ -206,7 +206,10 @@ def collect_transitions(
             start region wider than the task's initial belief so that a random policy covers
             the whole world (FloorPositioning: ``{"initial_x_range": [0.1, 1.9]}``). They
             override ``problem_kwargs`` for the collecting envs, are recorded separately in
-            the manifest, and are not inherited by a model trained on the data.
+            the manifest, and are not inherited by a model trained on the data. Default
+            (``None``): the data set's own when resuming one, else the problem's
+            :attr:`~torchrl_voila.envs.POMDPModel.exploration_kwargs`; ``{}`` collects from
+            the task's own start.
         num_workers: collector processes (``> 1`` uses ``MultiSyncCollector``).
         envs_per_worker: batch size of each worker's env (independent episodes; keep
             ``num_transitions / (envs_per_worker * num_workers)`` above the episode length so
@@ -230,12 +233,21 @@ def collect_transitions(
         >>> len(load_transitions(folder))
         64
     """
-    problem_kwargs, collection_kwargs = dict(problem_kwargs or {}), dict(collection_kwargs or {})
-    for name, kwargs in (("problem_kwargs", problem_kwargs), ("collection_kwargs", collection_kwargs)):
+    from torchrl_voila.envs.registry import problem_class
+
+    out_dir = Path(out_dir)
+    if collection_kwargs is None:
+        existing = read_manifest(out_dir) if (out_dir / MANIFEST).exists() else None
+        collection_kwargs = (existing.get("collection_kwargs", {}) if existing is not None
+                             else problem_class(problem).exploration_kwargs)
+    kwargs_in = {"problem_kwargs": problem_kwargs or {}, "collection_kwargs": collection_kwargs}
+    for name, kwargs in kwargs_in.items():
         try:
-            json.dumps(kwargs)
+            # as the manifest will hold them (tuples become lists), so a resumed run compares alike
+            kwargs_in[name] = json.loads(json.dumps(dict(kwargs)))
         except TypeError as exc:
             raise TypeError(f"{name} must be JSON-serialisable (they go in the manifest): {exc}") from exc
+    problem_kwargs, collection_kwargs = kwargs_in["problem_kwargs"], kwargs_in["collection_kwargs"]
     for name, value in (("num_transitions", num_transitions), ("num_workers", num_workers),
                         ("envs_per_worker", envs_per_worker), ("frames_per_batch", frames_per_batch)):
         if not isinstance(value, int) or value < 1:
@@ -245,7 +257,6 @@ def collect_transitions(
         # The collector steps all envs together; a batch is a whole number of such steps.
         frames_per_batch = max(rows_per_step, (frames_per_batch // rows_per_step) * rows_per_step)
 
-    out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     if (out_dir / MANIFEST).exists():
         manifest = read_manifest(out_dir)

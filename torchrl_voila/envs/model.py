@@ -80,6 +80,11 @@ class POMDPModel(abc.ABC):
     rollout_depth: int = 10
     #: Whether :meth:`step` checks values (action range, NaN) as well as shapes.
     validate_inputs: bool = True
+    #: Constructor arguments under which a random policy explores the whole world, for
+    #: task-agnostic offline data (e.g. a start region wider than the task's initial belief).
+    #: ``voila collect`` / ``collect_transitions`` use them for collection only, unless told
+    #: otherwise; empty when the task's own start already does.
+    exploration_kwargs: dict = {}
 
     def __init__(self, *, device: torch.device | str = "cpu", seed: int | None = 0) -> None:
         self.device = torch.device(device)

@@ -11,7 +11,7 @@ from torchrl.envs import InitTracker, TransformedEnv
 from torchrl_voila.envs.env import POMDPEnv
 from torchrl_voila.envs.model import POMDPModel
 
-__all__ = ["make", "make_model", "register", "registered_problems"]
+__all__ = ["make", "make_model", "problem_class", "register", "registered_problems"]
 
 _REGISTRY: dict[str, str] = {
     "tiger": "torchrl_voila.envs.problems.tiger:Tiger",
@@ -34,6 +34,20 @@ def registered_problems() -> list[str]:
     return sorted(_REGISTRY)
 
 
+def problem_class(name: str) -> type[POMDPModel]:
+    """The ``POMDPModel`` subclass registered as ``name`` (imported, not instantiated).
+
+    Examples:
+        >>> problem_class("tiger").__name__
+        'Tiger'
+    """
+    key = name.lower().replace("-", "_")
+    if key not in _REGISTRY:
+        raise KeyError(f"unknown problem {name!r}; known problems: {', '.join(registered_problems())}")
+    module_name, cls_name = _REGISTRY[key].split(":")
+    return getattr(importlib.import_module(module_name), cls_name)
+
+
 def make_model(name: str, **kwargs) -> POMDPModel:
     """Build the problem's ``POMDPModel`` (``kwargs`` go to its constructor).
 
@@ -45,12 +59,7 @@ def make_model(name: str, **kwargs) -> POMDPModel:
         ...
         KeyError: "unknown problem 'nope'; known problems: ..."
     """
-    key = name.lower().replace("-", "_")
-    if key not in _REGISTRY:
-        raise KeyError(f"unknown problem {name!r}; known problems: {', '.join(registered_problems())}")
-    module_name, cls_name = _REGISTRY[key].split(":")
-    cls = getattr(importlib.import_module(module_name), cls_name)
-    return cls(**kwargs)
+    return problem_class(name)(**kwargs)
 
 
 def make(

@@ -22,14 +22,17 @@ ARCHITECTURE_FIELDS = (
 
 @dataclasses.dataclass
 class TrainingConfig:
-    """Hyperparameters of VOiLA training (defaults: ~10 minutes on a 2-core CPU for FloorPositioning).
+    """Hyperparameters of VOiLA training (defaults: ~16 minutes on a 2-core CPU for FloorPositioning).
 
     The paper gives no training hyperparameters; :meth:`large` is the networks' default
     width (256) with larger batches and more steps, for a GPU.
     """
 
     diffusion_steps: int = 40_000
-    distill_steps: int = 20_000
+    #: the one-pass student needs far more steps than its loss suggests to be as sharp at
+    #: walls as its ODE teacher (FloorPositioning stubs: 2-43 % of blocked pushes crossed at
+    #: 20,000 steps, 0-7 % at 80,000; benchmarks/floor_wall_leaks.py)
+    distill_steps: int = 80_000
     likelihood_steps: int = 9000
     batch_size: int = 256
     #: in-batch InfoNCE scores an N x N matrix: cost grows ~N^2 (256 is ~20x slower than 64 on CPU)

@@ -137,6 +137,12 @@ class FloorPositioning(POMDPModel):
         tensor([100.])
     """
 
+    #: Task-agnostic data start anywhere on either floor, away from the outer walls, not only
+    #: where the task's initial belief puts the robot (x in [0.8, 1.2]): from there a random
+    #: walk hardly reaches the stubs at x = 0.4, and the learned transition walks through
+    #: them (docs/results.md, "Walls and the filter").
+    exploration_kwargs = {"initial_x_range": (0.1, 1.9), "initial_y_range": (0.02, 0.48)}
+
     def __init__(
         self,
         step_size: float = 0.05,
