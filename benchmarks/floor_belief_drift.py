@@ -176,7 +176,7 @@ def main(argv=None) -> dict:
                  "exact-likelihood": _Hybrid(learned, exact)}[args.parts]
     out = {"model": args.run, "parts": args.parts if args.run != "exact" else "exact"}
     if args.run != "exact":
-        out.update({name: getattr(learned, name) for name in INFERENCE_OPTIONS})  # the values the filter used
+        out.update({name: getattr(learned, name) for name in INFERENCE_OPTIONS})  # the values the model used
     out.update(belief_drift(model, runs=args.runs, steps=args.steps, particles=args.particles, seed=args.seed,
                             walk=args.walk))
     for key, value in out.items():

@@ -89,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return 2
     args.inference_options = {name: getattr(args, name) for name in INFERENCE_OPTIONS if getattr(args, name) is not None}
-    # validates the file and the flags before any episode; carries the filter's options as the
+    # validates the file and the flags before any episode; carries the inference options as the
     # workers will use them
     try:
         saved = LearnedPOMDPModel.load(model_path, **args.inference_options)
@@ -117,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
         "problem_kwargs": problem_kwargs,
         "planner": "vopp",
         "planner_kwargs": planner_kwargs,
-        **{name: getattr(saved, name) for name in INFERENCE_OPTIONS},  # the values the filter used
+        **{name: getattr(saved, name) for name in INFERENCE_OPTIONS},  # the values the model used
         "seed": args.seed,
     }
     try:

@@ -236,9 +236,9 @@ def collect_transitions(
     from torchrl_voila.envs.registry import problem_class
 
     out_dir = Path(out_dir)
+    manifest = read_manifest(out_dir) if (out_dir / MANIFEST).exists() else None  # a data set to resume
     if collection_kwargs is None:
-        existing = read_manifest(out_dir) if (out_dir / MANIFEST).exists() else None
-        collection_kwargs = (existing.get("collection_kwargs", {}) if existing is not None
+        collection_kwargs = (manifest.get("collection_kwargs", {}) if manifest is not None
                              else problem_class(problem).exploration_kwargs)
     kwargs_in = {"problem_kwargs": problem_kwargs or {}, "collection_kwargs": collection_kwargs}
     for name, kwargs in kwargs_in.items():
@@ -258,8 +258,7 @@ def collect_transitions(
         frames_per_batch = max(rows_per_step, (frames_per_batch // rows_per_step) * rows_per_step)
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    if (out_dir / MANIFEST).exists():
-        manifest = read_manifest(out_dir)
+    if manifest is not None:
         _check_compatible(manifest, problem, problem_kwargs, collection_kwargs, seed, out_dir)
     else:
         manifest = _new_manifest(problem, problem_kwargs, collection_kwargs, seed, envs_per_worker, num_workers,

@@ -442,7 +442,7 @@ class LearnedPOMDPModel(POMDPModel):
             except Exception as exc:  # noqa: BLE001 - report which network does not fit
                 raise CheckpointError(f"{path}: cannot rebuild network {name!r} ({entry['class']}): {exc}") from exc
             networks[name], kwargs[name] = net, entry["kwargs"]
-        # Filter options: the caller's, else the file's; a file older than an option gets the
+        # Inference options: the caller's, else the file's; a file older than an option gets the
         # constructor's default (one place for it).
         options = {name: state[name] for name in INFERENCE_OPTIONS if name in state}
         options.update({name: value for name, value in inference_options.items() if value is not None})

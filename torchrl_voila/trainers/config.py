@@ -30,8 +30,8 @@ class TrainingConfig:
 
     diffusion_steps: int = 40_000
     #: the one-pass student needs far more steps than its loss suggests to be as sharp at
-    #: walls as its ODE teacher (FloorPositioning stubs: 2-43 % of blocked pushes crossed at
-    #: 20,000 steps, 0-7 % at 80,000; benchmarks/floor_wall_leaks.py)
+    #: walls as its ODE teacher (FloorPositioning, pushes into each wall at omega = 0: 1-41 %
+    #: of them crossed at 20,000 steps, 0-8 % at 80,000; benchmarks/floor_wall_leaks.py)
     distill_steps: int = 80_000
     likelihood_steps: int = 9000
     batch_size: int = 256
