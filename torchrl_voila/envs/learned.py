@@ -15,7 +15,6 @@ internally with statistics fitted on the training data, which live in their
 """
 from __future__ import annotations
 
-import importlib
 import os
 from typing import Any
 
@@ -25,8 +24,15 @@ from torch import nn
 
 from torchrl_voila.data.codec import SpecCodec
 from torchrl_voila.envs.model import POMDPModel
+from torchrl_voila.io.fileformat import (
+    CheckpointError,
+    check_plain_kwargs,
+    read_checkpoint,
+    resolve_network_class,
+    save_checkpoint,
+)
 
-__all__ = ["LearnedPOMDPModel", "INFERENCE_OPTIONS"]
+__all__ = ["LearnedPOMDPModel", "INFERENCE_OPTIONS", "NETWORK_CLASSES"]
 
 #: The constructor options that shape how the trained networks are used: how the model draws
 #: transitions and how it weighs and moves particles (saved with the model;
@@ -38,17 +44,20 @@ _NETWORKS = ("transition_generator", "observation_generator", "likelihood")
 _KIND = "learned_model"
 
 
-def _class_path(module: nn.Module) -> str:
+#: The only classes a saved model's networks may be built from (looked up in
+#: :data:`NETWORK_PACKAGE` by name, never imported from a path the file names).
+NETWORK_CLASSES = ("Generator", "Denoiser", "LikelihoodModel", "LikelihoodEnsemble")
+NETWORK_PACKAGE = "torchrl_voila.modules"
+
+
+def _class_name(module: nn.Module, name: str) -> str:
     cls = type(module)
-    return f"{cls.__module__}:{cls.__qualname__}"
-
-
-def _import_class(path: str) -> type:
-    module_name, _, qualname = path.partition(":")
-    obj: Any = importlib.import_module(module_name)
-    for part in qualname.split("."):
-        obj = getattr(obj, part)
-    return obj
+    if cls.__name__ not in NETWORK_CLASSES or not cls.__module__.startswith(NETWORK_PACKAGE):
+        raise ValueError(
+            f"LearnedPOMDPModel can save only networks of {NETWORK_PACKAGE} ({', '.join(NETWORK_CLASSES)}); "
+            f"{name} is a {cls.__module__}.{cls.__qualname__}, which load would refuse to build"
+        )
+    return cls.__name__
 
 
 class LearnedPOMDPModel(POMDPModel):
@@ -177,6 +186,8 @@ class LearnedPOMDPModel(POMDPModel):
         if not 0 <= transition_temperature <= 1:
             raise ValueError(f"LearnedPOMDPModel: transition_temperature must be in [0, 1], got {transition_temperature}")
         self.transition_temperature = float(transition_temperature)
+        #: checksum of the file this model was loaded from or last saved to (None: never on disk)
+        self.checksum: str | None = None
         self._check_network_dims()
 
     def _build_codecs(self) -> None:
@@ -382,7 +393,7 @@ class LearnedPOMDPModel(POMDPModel):
         return {
             "networks": {
                 name: {
-                    "class": _class_path(getattr(self, name)),
+                    "class": _class_name(getattr(self, name), name),
                     "kwargs": self.network_kwargs[name],
                     "state_dict": {k: v.detach().cpu() for k, v in getattr(self, name).state_dict().items()},
                 }
@@ -396,11 +407,13 @@ class LearnedPOMDPModel(POMDPModel):
             **{name: getattr(self, name) for name in INFERENCE_OPTIONS},
         }
 
-    def save(self, path: str | os.PathLike) -> None:
-        """Write the model atomically to ``path`` (restore with :meth:`load`)."""
-        from torchrl_voila.trainers.checkpoint import save_checkpoint
+    def save(self, path: str | os.PathLike) -> str:
+        """Write the model atomically to ``path``, sealed with a checksum (restore with :meth:`load`).
 
-        save_checkpoint(path, self.state_dict(), kind=_KIND)
+        Returns the checksum (also :attr:`checksum` of the model :meth:`load` returns).
+        """
+        self.checksum = save_checkpoint(path, self.state_dict(), kind=_KIND)
+        return self.checksum
 
     @classmethod
     def load(
@@ -417,37 +430,53 @@ class LearnedPOMDPModel(POMDPModel):
         ``task_model`` defaults to the problem recorded in the file (``make_model(name, **kwargs)``).
         ``inference_options`` (any of :data:`INFERENCE_OPTIONS`; ``None`` keeps the file's value)
         override the saved ones; a file older than an option gets the constructor's default.
-        A damaged file raises :class:`~torchrl_voila.trainers.checkpoint.CheckpointError` naming it.
+        The file is untrusted: it is read without unpickling objects, its checksum is verified,
+        and its networks are built only from :data:`NETWORK_CLASSES` with plain-value arguments,
+        checked before anything is imported or called. A damaged or crafted file raises
+        :class:`~torchrl_voila.io.CheckpointError` naming it. The returned model's
+        :attr:`checksum` identifies the file's content (``voila eval`` records it).
         """
         from torchrl_voila.envs.registry import make_model
-        from torchrl_voila.trainers.checkpoint import CheckpointError, load_checkpoint
 
         unknown = sorted(set(inference_options) - set(INFERENCE_OPTIONS))
         if unknown:
             raise TypeError(f"LearnedPOMDPModel.load: unknown options {unknown}; the inference options are {list(INFERENCE_OPTIONS)}")
-        state = load_checkpoint(path, kind=_KIND)
+        state, checksum = read_checkpoint(path, kind=_KIND)
         problem = state.get("problem")
         if task_model is None:
             if not problem:
                 raise ValueError(f"{path} records no problem: pass the task model to LearnedPOMDPModel.load")
-            task_model = make_model(problem["name"], **problem.get("kwargs", {}))
+            if not isinstance(problem, dict) or not isinstance(problem.get("name"), str):
+                raise CheckpointError(f"{path}: the recorded problem must be {{'name': str, 'kwargs': {{...}}}}")
+            task_model = make_model(problem["name"], **check_plain_kwargs(problem.get("kwargs", {}),
+                                                                          f"{path}: problem"))
         if device is not None:
             task_model = task_model.to(device)
         networks, kwargs = {}, {}
         for name in _NETWORKS:
-            entry = state["networks"][name]
+            where = f"{path}: network {name!r}"
+            entry = state.get("networks", {}).get(name) if isinstance(state.get("networks"), dict) else None
+            if not isinstance(entry, dict) or not isinstance(entry.get("state_dict"), dict):
+                raise CheckpointError(f"{where} is missing from the file")
+            # the allow-list and the plain arguments are checked before any import or call
+            net_cls = resolve_network_class(entry.get("class"), NETWORK_CLASSES, NETWORK_PACKAGE, where)
+            net_kwargs = check_plain_kwargs(entry.get("kwargs", {}), where)
             try:
-                net = _import_class(entry["class"])(**entry["kwargs"])
+                net = net_cls(**net_kwargs)
                 net.load_state_dict(entry["state_dict"])
             except Exception as exc:  # noqa: BLE001 - report which network does not fit
-                raise CheckpointError(f"{path}: cannot rebuild network {name!r} ({entry['class']}): {exc}") from exc
-            networks[name], kwargs[name] = net, entry["kwargs"]
+                raise CheckpointError(f"{where}: cannot rebuild it as {net_cls.__name__}: {exc}") from exc
+            networks[name], kwargs[name] = net, net_kwargs
         # Inference options: the caller's, else the file's; a file older than an option gets the
         # constructor's default (one place for it).
         options = {name: state[name] for name in INFERENCE_OPTIONS if name in state}
+        residual = state.get("transition_residual", False)
+        for name, value in {**options, "transition_residual": residual}.items():
+            if not isinstance(value, (int, float)):
+                raise CheckpointError(f"{path}: {name} must be a number, got {type(value).__name__}")
         options.update({name: value for name, value in inference_options.items() if value is not None})
         model = cls(task_model, **networks, network_kwargs=kwargs, problem=problem,
-                    transition_residual=state.get("transition_residual", False), **options,
+                    transition_residual=residual, **options,
                     device=device, seed=seed)
         if (model.state_codec.dim, model.observation_codec.dim) != (state["state_dim"], state["observation_dim"]):
             raise ValueError(
@@ -455,4 +484,5 @@ class LearnedPOMDPModel(POMDPModel):
                 f"{state['observation_dim']}, but {task_model.name} has {model.state_codec.dim} and "
                 f"{model.observation_codec.dim}"
             )
+        model.checksum = checksum
         return model
