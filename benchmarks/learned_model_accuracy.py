@@ -179,7 +179,7 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as scratch, torch.no_grad():
         collect_transitions(problem["name"], args.transitions, Path(scratch) / "data",
                             problem_kwargs=problem.get("kwargs", {}), seed=args.seed, progress=False, verbose=False)
-        buffer = load_transitions(Path(scratch) / "data", scratch_dir=scratch)
+        buffer = load_transitions(Path(scratch) / "data")
         data = buffer[:]
         data = data.to_tensordict() if hasattr(data, "to_tensordict") else data
         figures = evaluate_accuracy(model, data, candidates=args.candidates, seed=args.seed)

@@ -27,13 +27,13 @@ SMALL = dict(envs_per_worker=8, frames_per_batch=128, progress=False, verbose=Fa
 def written_chunks(monkeypatch):
     """Spy on the chunks handed to disk: the tensors the collector produced, before any I/O."""
     chunks = []
-    original = collection._write_chunk
+    original = collection.disk.write_rows
 
-    def spy(out_dir, index, data):
+    def spy(out_dir, layout, start, data):
         chunks.append(data.clone())
-        return original(out_dir, index, data)
+        return original(out_dir, layout, start, data)
 
-    monkeypatch.setattr(collection, "_write_chunk", spy)
+    monkeypatch.setattr(collection.disk, "write_rows", spy)
     return chunks
 
 
@@ -105,6 +105,12 @@ def test_resume_appends_only_the_missing_transitions(tmp_path, written_chunks):
     _assert_same(data[:300], first)
     _assert_same(data[300:], torch.cat(written_chunks))
     assert summary["num_segments"] == 2
+    # the storage grew in place to the larger target, still in TorchRL's layout
+    from torchrl.data import LazyMemmapStorage
+
+    storage = LazyMemmapStorage(read_manifest(folder)["capacity"])
+    storage.loads(folder / "storage")
+    assert len(storage) == 500 and torch.equal(storage[:]["action"], data["action"])
     # the new segment starts new episodes with new ids
     assert set(data["traj_id"][300:].tolist()).isdisjoint(first["traj_id"].tolist())
     assert bool(data["is_init"][300].all())
@@ -118,27 +124,26 @@ def test_resume_appends_only_the_missing_transitions(tmp_path, written_chunks):
 
 def test_crash_mid_batch_leaves_a_consistent_resumable_data_set(tmp_path, monkeypatch):
     folder = tmp_path / "ds"
-    original = collection._write_chunk
+    original = collection.disk.write_rows
     calls = []
 
-    def crashing(out_dir, index, data):
-        calls.append(index)
-        if index == 2:  # die half-way through writing the third chunk
-            partial = out_dir / collection.CHUNKS / ".tmp-chunk-000002-crash"
-            data[:10].memmap(prefix=partial)
+    def crashing(out_dir, layout, start, data):
+        calls.append(start)
+        if len(calls) == 3:  # die half-way through writing the third chunk
+            original(out_dir, layout, start, data[:10])
             raise KeyboardInterrupt("simulated crash")
-        return original(out_dir, index, data)
+        return original(out_dir, layout, start, data)
 
-    monkeypatch.setattr(collection, "_write_chunk", crashing)
+    monkeypatch.setattr(collection.disk, "write_rows", crashing)
     with pytest.raises(KeyboardInterrupt):
         collect_transitions("floor_positioning", 500, folder, **SMALL)
     assert read_manifest(folder)["num_transitions"] == 256
-    assert len(load_transitions(folder)) == 256
-    monkeypatch.setattr(collection, "_write_chunk", original)
+    assert len(load_transitions(folder)) == 256  # the half-written rows are not counted (nor checksummed)
+    monkeypatch.setattr(collection.disk, "write_rows", original)
     collect_transitions("floor_positioning", 500, folder, **SMALL)
     assert len(load_transitions(folder)) == 500
-    leftovers = sorted(p.name for p in (folder / collection.CHUNKS).iterdir())
-    assert leftovers == [f"chunk-{i:06d}" for i in range(len(read_manifest(folder)["chunks"]))]
+    assert sorted(p.name for p in folder.iterdir()) == [
+        ".lock", "buffer_metadata.json", "manifest.json", "storage", "summary.json", "writer"]
 
 
 def test_incompatible_or_damaged_data_sets_give_clear_errors(tmp_path):
@@ -157,8 +162,8 @@ def test_incompatible_or_damaged_data_sets_give_clear_errors(tmp_path):
 
     broken = tmp_path / "broken"
     shutil.copytree(folder, broken)
-    shutil.rmtree(broken / "chunks" / "chunk-000000")
-    with pytest.raises(TransitionDataError, match="chunk-000000"):
+    (broken / "storage" / "next" / "observation.memmap").unlink()
+    with pytest.raises(TransitionDataError, match="leaf 'next/observation': .*observation.memmap does not exist"):
         load_transitions(broken)
     (broken / "manifest.json").write_text('{"format": "torchrl_voila.transi')  # truncated
     with pytest.raises(TransitionDataError, match="corrupt data set manifest .*manifest.json"):
@@ -278,3 +283,152 @@ def test_collection_kwargs_shape_the_data_but_not_the_task(tmp_path):
     del record["collection_kwargs"]
     (plain / "manifest.json").write_text(json.dumps(record))
     assert collect_transitions("floor_positioning", 256, plain, **SMALL)["num_transitions"] == 256
+
+
+# ---------------------------------------------------------------------------- integrity and safety
+@pytest.fixture(scope="module")
+def small_data_set(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("integrity") / "ds"
+    collect_transitions("floor_positioning", 256, folder, **SMALL)
+    return folder
+
+
+def _copy(folder, tmp_path):
+    target = tmp_path / "copy"
+    shutil.copytree(folder, target)
+    return target
+
+
+def test_manifest_records_every_leaf_and_torchrl_reads_the_folder(small_data_set):
+    from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
+
+    manifest = read_manifest(small_data_set)
+    record = manifest["leaves"]["next/state/position"]
+    assert record["shape"] == [2] and record["dtype"] == "float32" and record["bytes"] == 256 * 2 * 4
+    assert len(record["sha256"]) == 64 and record["file"] == "storage/next/state/position.memmap"
+    assert manifest["checksum"] == collection.data_set_checksum(manifest) == load_transitions(small_data_set).checksum
+    # TorchRL's own loaders read the same folder
+    ours = _data(small_data_set)
+    buffer = TensorDictReplayBuffer(storage=LazyMemmapStorage(manifest["capacity"]))
+    buffer.loads(small_data_set)
+    assert len(buffer) == 256
+    _assert_same(buffer[:].exclude("index").to_tensordict(), ours)
+    storage = LazyMemmapStorage(manifest["capacity"])
+    storage.loads(small_data_set / "storage")
+    assert len(storage) == 256
+
+
+def test_a_truncated_leaf_is_an_error_and_the_file_is_not_grown(small_data_set, tmp_path):
+    folder = _copy(small_data_set, tmp_path)
+    leaf = folder / "storage" / "state" / "position.memmap"
+    with open(leaf, "r+b") as file:
+        file.truncate(100)
+    with pytest.raises(TransitionDataError, match=r"leaf 'state/position': .*position.memmap is truncated \(100 bytes"):
+        load_transitions(folder)
+    assert leaf.stat().st_size == 100
+    with pytest.raises(TransitionDataError, match="truncated"):  # resuming refuses to append to it as well
+        collect_transitions("floor_positioning", 512, folder, **SMALL)
+    assert leaf.stat().st_size == 100
+
+
+def test_a_flipped_bit_or_an_edited_count_is_an_error(small_data_set, tmp_path):
+    folder = _copy(small_data_set, tmp_path)
+    leaf = folder / "storage" / "next" / "observation.memmap"
+    blob = bytearray(leaf.read_bytes())
+    blob[17] ^= 0x04
+    leaf.write_bytes(bytes(blob))
+    with pytest.raises(TransitionDataError, match="leaf 'next/observation'.*does not match its checksum"):
+        load_transitions(folder)
+    folder = tmp_path / "edited"
+    shutil.copytree(small_data_set, folder)
+    manifest = json.loads((folder / "manifest.json").read_text())
+    manifest["num_transitions"] = 250
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(TransitionDataError, match="inconsistent"):
+        load_transitions(folder)
+    manifest["chunks"][-1]["num_transitions"] -= 6  # a consistent-looking edit: the byte sizes give it away
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(TransitionDataError, match="the manifest is damaged or was edited"):
+        load_transitions(folder)
+
+
+class _Payload:
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        import os
+
+        return (os.system, (f"touch {self.marker}",))
+
+
+def test_a_crafted_data_set_runs_no_code_and_names_no_outside_file(small_data_set, tmp_path):
+    import pickle
+
+    folder = _copy(small_data_set, tmp_path)
+    marker = tmp_path / "marker"
+    # a pickled field next to the memmaps, even declared in tensordict's own metadata, is never read
+    (folder / "storage" / "evil.pickle").write_bytes(pickle.dumps(_Payload(marker)))
+    meta = json.loads((folder / "storage" / "meta.json").read_text())
+    meta["evil"] = {"type": "pickle"}
+    (folder / "storage" / "meta.json").write_text(json.dumps(meta))
+    assert len(load_transitions(folder)) == 256
+    manifest = json.loads((folder / "manifest.json").read_text())
+    for name, record in (("evil", {"shape": [], "dtype": "object", "bytes": 0, "sha256": ""}),
+                         ("../../outside", {"shape": [1], "dtype": "float32", "bytes": 1024, "sha256": ""})):
+        crafted = dict(manifest, leaves={**manifest["leaves"], name: record})
+        (folder / "manifest.json").write_text(json.dumps(crafted))
+        with pytest.raises(TransitionDataError, match="dtype 'object'|not a plain key path"):
+            load_transitions(folder)
+    assert not marker.exists()
+
+
+def test_a_second_writer_fails_at_once_with_a_clear_message(small_data_set, tmp_path):
+    import fcntl
+    import os
+    import time
+
+    folder = _copy(small_data_set, tmp_path)
+    before = (folder / "manifest.json").read_text()
+    fd = os.open(folder / ".lock", os.O_RDWR)  # another process's collect, as the kernel sees it
+    fcntl.flock(fd, fcntl.LOCK_EX)
+    try:
+        start = time.perf_counter()
+        with pytest.raises(TransitionDataError, match="another process is writing the data set at .*wait for it"):
+            collect_transitions("floor_positioning", 512, folder, **SMALL)
+        assert time.perf_counter() - start < 5
+        with pytest.raises(TransitionDataError, match="another process is writing"):
+            load_transitions(folder)  # and nobody reads half-committed rows meanwhile
+    finally:
+        os.close(fd)
+    assert (folder / "manifest.json").read_text() == before
+    assert len(load_transitions(folder)) == 256
+
+
+def test_foreign_folders_are_refused_and_unknown_files_never_deleted(small_data_set, tmp_path):
+    foreign = tmp_path / "photos"
+    foreign.mkdir()
+    (foreign / "holiday.jpg").write_bytes(b"jpeg")
+    (foreign / "chunks").mkdir()
+    (foreign / "chunks" / "notes.txt").write_text("mine")
+    with pytest.raises(TransitionDataError, match="is not empty and holds no data set .*found chunks, holiday.jpg"):
+        collect_transitions("floor_positioning", 128, foreign, **SMALL)
+    assert sorted(p.name for p in foreign.iterdir()) == ["chunks", "holiday.jpg"]
+    assert (foreign / "chunks" / "notes.txt").read_text() == "mine"
+    folder = _copy(small_data_set, tmp_path)
+    (folder / "README.txt").write_text("keep me")
+    (folder / "storage" / "extra.bin").write_bytes(b"x")
+    collect_transitions("floor_positioning", 384, folder, **SMALL)
+    assert (folder / "README.txt").read_text() == "keep me" and (folder / "storage" / "extra.bin").exists()
+    assert len(load_transitions(folder)) == 384
+
+
+def test_loaded_buffers_are_read_only_views_of_the_files(small_data_set, tmp_path):
+    folder = _copy(small_data_set, tmp_path)
+    before = collection.data_set_checksum(read_manifest(folder))
+    buffer = load_transitions(folder)
+    buffer[:]["action"]  # a sample is a copy; writing to the storage itself stays private too
+    storage = buffer.storage._storage
+    storage["action"][:] = 0
+    assert load_transitions(folder).checksum == before
+    assert torch.equal(_data(folder)["action"], _data(small_data_set)["action"])

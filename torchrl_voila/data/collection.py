@@ -9,55 +9,61 @@ and, under ``"next"``, ``state``, ``observation``, ``reward``, ``done``, ``termi
 
 On-disk layout of ``out_dir`` (the manifest is the commit point)::
 
-    manifest.json          # committed chunks, counts, config; replaced atomically per chunk
-    chunks/chunk-000000/   # one memory-mapped TensorDict per committed collector batch
-    summary.json           # counts, episodes, per-key shapes, wall time
+    manifest.json      # committed rows, every leaf's shape, dtype, bytes and SHA-256, config
+    storage/ writer/ buffer_metadata.json   # TorchRL's LazyMemmapStorage layout (data/storage.py)
+    summary.json       # counts, episodes, per-key shapes, wall time
+    .lock              # held by the one writer (fcntl); a second writer fails at once
 
-A chunk is written to a temporary folder and renamed into place *before* the manifest lists
-it, so a crash at any point leaves the manifest describing complete chunks only; anything
-it does not list is debris, removed by the next run. Re-running with a larger target
-appends only the missing transitions, in a new *segment* (a fresh collector run whose seed
-is derived from ``seed`` and the segment index, starting new episodes).
+Each collector batch is written into the storage's next free rows and fsynced *before* the
+manifest (replaced atomically) counts and checksums it, so a crash at any point leaves the
+manifest describing complete rows only. Re-running with a larger target appends only the
+missing transitions, in a new *segment* (a fresh collector run whose seed is derived from
+``seed`` and the segment index, starting new episodes). Nothing but the project's own
+scratch folders is ever removed, and a non-empty folder that is not a data set is refused.
 
-:func:`load_transitions` rebuilds a :class:`~torchrl.data.TensorDictReplayBuffer` with a
-:class:`~torchrl.data.LazyMemmapStorage` holding exactly the committed transitions.
+:func:`load_transitions` trusts nothing on disk: it checks the manifest, every leaf's size
+and checksum, and maps the files read-only into a :class:`~torchrl.data.TensorDictReplayBuffer`
+without copying them; TorchRL reads the same folder with its own
+``TensorDictReplayBuffer(storage=LazyMemmapStorage(capacity)).loads(out_dir)``.
 """
 from __future__ import annotations
 
+import contextlib
 import functools
+import hashlib
 import json
 import os
-import shutil
 import time
 from pathlib import Path
 from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import LazyMemmapStorage, RandomSampler, TensorDictReplayBuffer
+from torchrl.data import RandomSampler, TensorDictReplayBuffer, TensorStorage
 from tqdm.auto import tqdm
 
-from torchrl_voila.data.atomic import atomic_write_json
+from torchrl_voila.data import storage as disk
+from torchrl_voila.io.atomic import atomic_write_json
+from torchrl_voila.io.lock import LOCK_NAME, FolderLockedError, folder_lock
 
 __all__ = ["collect_transitions", "load_transitions", "read_manifest", "TransitionDataError"]
 
 FORMAT = "torchrl_voila.transitions"
-VERSION = 1
+VERSION = 2
 MANIFEST = "manifest.json"
 SUMMARY = "summary.json"
-CHUNKS = "chunks"
 #: Seeds of successive segments are this far apart (any odd stride works; it only has to
 #: keep segments of one data set from replaying each other's random streams).
 SEGMENT_SEED_STRIDE = 1_000_003
 
 
 class TransitionDataError(RuntimeError):
-    """A transition data set on disk is missing, corrupt, or does not match the request."""
+    """A transition data set on disk is missing, corrupt, locked or does not match the request."""
 
 
 # ---------------------------------------------------------------------------- manifest
 def read_manifest(out_dir: str | os.PathLike) -> dict:
-    """The committed state of a data set folder (raises :class:`TransitionDataError`)."""
+    """The committed state of a data set folder, checked for consistency (raises :class:`TransitionDataError`)."""
     path = Path(out_dir) / MANIFEST
     if not path.exists():
         raise TransitionDataError(f"no transition data set at {Path(out_dir)}: {path} does not exist")
@@ -68,8 +74,26 @@ def read_manifest(out_dir: str | os.PathLike) -> dict:
     if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
         raise TransitionDataError(f"{path} is not a {FORMAT} manifest")
     if manifest.get("version") != VERSION:
-        raise TransitionDataError(f"{path} has format version {manifest.get('version')}, expected {VERSION}")
+        raise TransitionDataError(
+            f"{path} has format version {manifest.get('version')}, expected {VERSION} (version 1 data sets carry no "
+            "checksums and are not TorchRL's layout); collect the data set again into a new folder"
+        )
+    count, capacity, chunks = manifest.get("num_transitions"), manifest.get("capacity"), manifest.get("chunks")
+    if not (isinstance(count, int) and isinstance(capacity, int) and 0 <= count <= capacity and isinstance(chunks, list)
+            and all(isinstance(c, dict) and isinstance(c.get("num_transitions"), int) for c in chunks)
+            and sum(c["num_transitions"] for c in chunks) == count):
+        raise TransitionDataError(
+            f"{path} is inconsistent (num_transitions={count!r}, capacity={capacity!r}, chunks that do not add up); "
+            "the manifest is damaged or was edited"
+        )
     return manifest
+
+
+def data_set_checksum(manifest: dict) -> str:
+    """One SHA-256 for the committed content of a data set (row count and every leaf's checksum)."""
+    leaves = {name: record["sha256"] for name, record in (manifest.get("leaves") or {}).items()}
+    text = json.dumps({"num_transitions": manifest["num_transitions"], "leaves": leaves}, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()
 
 
 def _new_manifest(problem, problem_kwargs, collection_kwargs, seed, envs_per_worker, num_workers,
@@ -85,10 +109,12 @@ def _new_manifest(problem, problem_kwargs, collection_kwargs, seed, envs_per_wor
         "num_workers": num_workers,
         "frames_per_batch": frames_per_batch,
         "num_transitions": 0,
+        "capacity": 0,
         "num_segments": 0,
         "next_traj_id": 0,
         "wall_time_s": 0.0,
-        "keys": None,
+        "leaves": None,
+        "checksum": None,
         "chunks": [],
     }
 
@@ -152,28 +178,88 @@ def _to_transitions(batch: TensorDictBase, traj_offset: int) -> TensorDict:
     return flat
 
 
-def _write_chunk(out_dir: Path, index: int, data: TensorDict) -> str:
-    chunks = out_dir / CHUNKS
-    chunks.mkdir(parents=True, exist_ok=True)
-    name = f"chunk-{index:06d}"
-    final = chunks / name
-    tmp = chunks / f".tmp-{name}-{os.getpid()}"
-    for stale in (tmp, final):  # debris of a crashed run: never listed in the manifest
-        if stale.exists():
-            shutil.rmtree(stale)
-    data.memmap(prefix=tmp)
-    os.replace(tmp, final)
-    return name
+@contextlib.contextmanager
+def _data_set_lock(out_dir: Path, *, shared: bool = False):
+    try:
+        with folder_lock(out_dir, what="data set", shared=shared):
+            yield
+    except FolderLockedError as exc:
+        raise TransitionDataError(str(exc)) from None
 
 
-def _remove_debris(out_dir: Path, manifest: dict) -> None:
-    chunks = out_dir / CHUNKS
-    if not chunks.exists():
+def _layout(leaves: dict | None) -> dict | None:
+    return None if leaves is None else {name: {"shape": r["shape"], "dtype": r["dtype"]} for name, r in leaves.items()}
+
+
+def _refuse_foreign_folder(out_dir: Path) -> None:
+    found = sorted(p.name for p in out_dir.iterdir() if p.name != LOCK_NAME)
+    if found:
+        shown = ", ".join(found[:5]) + (", ..." if len(found) > 5 else "")
+        raise TransitionDataError(
+            f"{out_dir} is not empty and holds no data set (no {MANIFEST}; found {shown}); nothing was changed: "
+            "collect into a new or empty folder"
+        )
+
+
+def _commit(out_dir: Path, manifest: dict) -> None:
+    atomic_write_json(out_dir / MANIFEST, manifest)  # the commit point
+    if manifest["leaves"] is not None:
+        disk.write_torchrl_metadata(out_dir, manifest["num_transitions"], manifest["capacity"])
+
+
+def _collect_missing(out_dir, manifest, problem, problem_kwargs, collection_kwargs, num_transitions,
+                     envs_per_worker, num_workers, frames_per_batch, seed, progress) -> None:
+    """Run a collector segment for the transitions ``manifest`` lacks, committing batch by batch."""
+    committed = manifest["num_transitions"]
+    missing = num_transitions - committed
+    if missing <= 0:
         return
-    committed = {chunk["name"] for chunk in manifest["chunks"]}
-    for entry in chunks.iterdir():
-        if entry.name not in committed:
-            shutil.rmtree(entry) if entry.is_dir() else entry.unlink()
+    layout = _layout(manifest["leaves"])
+    if committed:  # never append to (and re-checksum) damaged rows
+        _open_data(out_dir, manifest, verify=True)
+    if layout is not None and manifest["capacity"] < num_transitions:  # room for the larger target
+        disk.grow_storage(out_dir, layout, committed, num_transitions)
+        manifest["capacity"] = num_transitions
+        _commit(out_dir, manifest)
+    session_start = time.perf_counter()
+    segment = manifest["num_segments"]
+    segment_seed = seed + SEGMENT_SEED_STRIDE * segment
+    traj_offset = manifest["next_traj_id"]
+    bar = tqdm(total=num_transitions, initial=committed, disable=not progress,
+               desc=f"collect {problem}", unit="tr", dynamic_ncols=True)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(segment_seed)  # RandomPolicy draws from the global RNG
+        collector = _build_collector(
+            problem, {**problem_kwargs, **collection_kwargs}, envs_per_worker, num_workers, frames_per_batch,
+            total_frames=-(-missing // frames_per_batch) * frames_per_batch, seed=segment_seed,
+        )
+        manifest["num_segments"] = segment + 1
+        try:
+            for batch in collector:
+                chunk = _to_transitions(batch, traj_offset)[: num_transitions - manifest["num_transitions"]]
+                chunk_layout = _key_layout(chunk)
+                if layout is None:
+                    layout = chunk_layout
+                    disk.create_storage(out_dir, layout, num_transitions)
+                    manifest["capacity"] = num_transitions
+                elif chunk_layout != layout:
+                    raise TransitionDataError(f"collected keys/shapes {chunk_layout} differ from the data set's {layout}")
+                start, rows = manifest["num_transitions"], chunk.batch_size[0]
+                disk.write_rows(out_dir, layout, start, chunk)  # durable before the manifest counts it
+                manifest["leaves"] = disk.leaf_records(out_dir, layout, start + rows)
+                manifest["chunks"].append({"start": start, "num_transitions": rows, "segment": segment})
+                manifest["num_transitions"] = start + rows
+                manifest["checksum"] = data_set_checksum(manifest)
+                manifest["next_traj_id"] = max(manifest["next_traj_id"], int(chunk["traj_id"].max()) + 1)
+                manifest["wall_time_s"] += time.perf_counter() - session_start
+                session_start = time.perf_counter()
+                _commit(out_dir, manifest)
+                bar.update(rows)
+                if manifest["num_transitions"] >= num_transitions:
+                    break
+        finally:
+            collector.shutdown()
+            bar.close()
 
 
 def collect_transitions(
@@ -257,110 +343,81 @@ def collect_transitions(
         # The collector steps all envs together; a batch is a whole number of such steps.
         frames_per_batch = max(rows_per_step, (frames_per_batch // rows_per_step) * rows_per_step)
 
+    if manifest is None and out_dir.is_dir():
+        _refuse_foreign_folder(out_dir)  # before the lock file, so a refused folder is left exactly as it was
     out_dir.mkdir(parents=True, exist_ok=True)
-    if manifest is not None:
-        _check_compatible(manifest, problem, problem_kwargs, collection_kwargs, seed, out_dir)
-    else:
-        manifest = _new_manifest(problem, problem_kwargs, collection_kwargs, seed, envs_per_worker, num_workers,
-                                 frames_per_batch)
-    _remove_debris(out_dir, manifest)
-
-    committed = manifest["num_transitions"]
-    missing = num_transitions - committed
-    session_start = time.perf_counter()
-    if missing > 0:
-        segment = manifest["num_segments"]
-        segment_seed = seed + SEGMENT_SEED_STRIDE * segment
-        traj_offset = manifest["next_traj_id"]
-        bar = tqdm(total=num_transitions, initial=committed, disable=not progress,
-                   desc=f"collect {problem}", unit="tr", dynamic_ncols=True)
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(segment_seed)  # RandomPolicy draws from the global RNG
-            collector = _build_collector(
-                problem, {**problem_kwargs, **collection_kwargs}, envs_per_worker, num_workers, frames_per_batch,
-                total_frames=-(-missing // frames_per_batch) * frames_per_batch, seed=segment_seed,
-            )
-            manifest["num_segments"] = segment + 1
-            try:
-                for batch in collector:
-                    chunk = _to_transitions(batch, traj_offset)[: num_transitions - manifest["num_transitions"]]
-                    layout = _key_layout(chunk)
-                    if manifest["keys"] is None:
-                        manifest["keys"] = layout
-                    elif manifest["keys"] != layout:
-                        raise TransitionDataError(
-                            f"collected keys/shapes {layout} differ from the data set's {manifest['keys']}"
-                        )
-                    name = _write_chunk(out_dir, len(manifest["chunks"]), chunk)
-                    manifest["chunks"].append({"name": name, "num_transitions": chunk.batch_size[0], "segment": segment})
-                    manifest["num_transitions"] += chunk.batch_size[0]
-                    manifest["next_traj_id"] = max(manifest["next_traj_id"], int(chunk["traj_id"].max()) + 1)
-                    manifest["wall_time_s"] += time.perf_counter() - session_start
-                    session_start = time.perf_counter()
-                    atomic_write_json(out_dir / MANIFEST, manifest)  # commit point
-                    bar.update(chunk.batch_size[0])
-                    if manifest["num_transitions"] >= num_transitions:
-                        break
-            finally:
-                collector.shutdown()
-                bar.close()
-    summary = summarize_transitions(out_dir)
-    atomic_write_json(out_dir / SUMMARY, summary)
+    with _data_set_lock(out_dir):
+        manifest = read_manifest(out_dir) if (out_dir / MANIFEST).exists() else None  # again, under the lock
+        if manifest is not None:
+            _check_compatible(manifest, problem, problem_kwargs, collection_kwargs, seed, out_dir)
+        else:
+            _refuse_foreign_folder(out_dir)
+            manifest = _new_manifest(problem, problem_kwargs, collection_kwargs, seed, envs_per_worker, num_workers,
+                                     frames_per_batch)
+            _commit(out_dir, manifest)  # from here on the folder is a (still empty) data set
+        disk.recover_storage(out_dir)
+        _collect_missing(out_dir, manifest, problem, problem_kwargs, collection_kwargs, num_transitions,
+                         envs_per_worker, num_workers, frames_per_batch, seed, progress)
+        summary = summarize_transitions(out_dir, _locked=True)
+        atomic_write_json(out_dir / SUMMARY, summary)
     if verbose:
         print(format_summary(summary))
     return summary
 
 
 # ---------------------------------------------------------------------------- loading
-def _load_chunks(out_dir: Path, manifest: dict) -> list[TensorDict]:
-    chunks = []
-    for entry in manifest["chunks"]:
-        path = out_dir / CHUNKS / entry["name"]
-        try:
-            chunk = TensorDict.load_memmap(path)
-        except Exception as exc:  # noqa: BLE001 - any failure means the chunk is unreadable
-            raise TransitionDataError(f"cannot read data chunk {path}: {exc}") from exc
-        if chunk.batch_size != torch.Size([entry["num_transitions"]]):
-            raise TransitionDataError(
-                f"data chunk {path} holds {tuple(chunk.batch_size)} rows, the manifest says {entry['num_transitions']}"
-            )
-        chunks.append(chunk)
-    return chunks
+def _open_data(out_dir: Path, manifest: dict, verify: bool) -> "TensorDictBase":
+    try:
+        return disk.open_verified(out_dir, manifest["leaves"], manifest["num_transitions"], verify=verify)
+    except disk.StorageError as exc:
+        raise TransitionDataError(f"the data set at {out_dir} cannot be used: {exc}") from exc
 
 
 def load_transitions(
     out_dir: str | os.PathLike,
     *,
     batch_size: int | None = None,
-    scratch_dir: str | os.PathLike | None = None,
     generator: torch.Generator | None = None,
+    verify: bool = True,
 ) -> TensorDictReplayBuffer:
-    """The committed transitions of ``out_dir`` in a ``TensorDictReplayBuffer``.
+    """The committed transitions of ``out_dir`` in a ``TensorDictReplayBuffer``, checked and read-only.
 
-    The buffer's ``LazyMemmapStorage`` is a copy (in ``scratch_dir``, default a temp
-    folder): writing to it never touches the data set. ``batch_size`` and ``generator`` set
-    the buffer's default sample size and sampling RNG.
+    The data set is untrusted: the manifest must be consistent, every leaf's file as long as
+    its rows and (``verify``, default) equal to its checksum, else :class:`TransitionDataError`
+    names the leaf and file. The buffer's :class:`~torchrl.data.TensorStorage` maps the files
+    read-only and private: nothing is copied up front, and writing to the buffer never touches
+    the data set. ``batch_size`` and ``generator`` set the buffer's default sample size and
+    sampling RNG. The buffer's ``checksum`` attribute is the data set's
+    (:func:`data_set_checksum`).
+
+    Examples:
+        >>> import tempfile
+        >>> folder = tempfile.mkdtemp()
+        >>> _ = collect_transitions("tiger", 32, folder, envs_per_worker=4, progress=False, verbose=False)
+        >>> buffer = load_transitions(folder, batch_size=8)
+        >>> len(buffer), buffer.sample()["next", "observation"].shape
+        (32, torch.Size([8]))
     """
     out_dir = Path(out_dir)
-    manifest = read_manifest(out_dir)
-    total = manifest["num_transitions"]
-    if total < 1:
-        raise TransitionDataError(f"the data set at {out_dir} is empty")
-    data = torch.cat(_load_chunks(out_dir, manifest), dim=0)
+    with _data_set_lock(out_dir, shared=True):
+        manifest = read_manifest(out_dir)
+        if manifest["num_transitions"] < 1:
+            raise TransitionDataError(f"the data set at {out_dir} is empty")
+        data = _open_data(out_dir, manifest, verify)
     buffer = TensorDictReplayBuffer(
-        storage=LazyMemmapStorage(total, scratch_dir=scratch_dir),
-        sampler=RandomSampler(),
-        batch_size=batch_size,
-        generator=generator,
+        storage=TensorStorage(data), sampler=RandomSampler(), batch_size=batch_size, generator=generator,
     )
-    buffer.extend(data)
+    buffer.checksum = manifest["checksum"]
     return buffer
 
 
 # ---------------------------------------------------------------------------- summary
-def summarize_transitions(out_dir: str | os.PathLike) -> dict[str, Any]:
-    """Counts, episodes, per-key shapes and wall time of a data set folder."""
+def summarize_transitions(out_dir: str | os.PathLike, *, _locked: bool = False) -> dict[str, Any]:
+    """Counts, episodes, per-key shapes and wall time of a data set folder (verified)."""
     out_dir = Path(out_dir)
+    if not _locked:
+        with _data_set_lock(out_dir, shared=True):
+            return summarize_transitions(out_dir, _locked=True)
     manifest = read_manifest(out_dir)
     summary: dict[str, Any] = {
         "problem": manifest["problem"],
@@ -376,13 +433,13 @@ def summarize_transitions(out_dir: str | os.PathLike) -> dict[str, Any]:
         "transitions_per_s": (
             round(manifest["num_transitions"] / manifest["wall_time_s"], 1) if manifest["wall_time_s"] > 0 else None
         ),
-        "keys": manifest["keys"],
+        "keys": _layout(manifest["leaves"]),
+        "checksum": manifest["checksum"],
     }
     if manifest["num_transitions"]:
-        chunks = _load_chunks(out_dir, manifest)
-        traj_id = torch.cat([c["traj_id"] for c in chunks])
-        terminated = torch.cat([c["next", "terminated"].reshape(-1) for c in chunks])
-        truncated = torch.cat([c["next", "truncated"].reshape(-1) for c in chunks])
+        data = _open_data(out_dir, manifest, verify=True)
+        traj_id = data["traj_id"]
+        terminated, truncated = data["next", "terminated"].reshape(-1), data["next", "truncated"].reshape(-1)
         summary.update(
             num_episodes=int(traj_id.unique().numel()),
             num_terminated=int(terminated.sum()),
