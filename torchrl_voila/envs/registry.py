@@ -19,6 +19,7 @@ _REGISTRY: dict[str, str] = {
     "navigation": "torchrl_voila.envs.problems.navigation:Navigation",
     "mars": "torchrl_voila.envs.problems.mars:MARS",
     "floor_positioning": "torchrl_voila.envs.problems.floor_positioning:FloorPositioning",
+    "legged_navigation": "torchrl_voila.envs.mujoco.legged_navigation:LeggedNavigation",
 }
 
 
