@@ -321,3 +321,161 @@ def test_generators_can_have_their_own_width():
         assert own[name][1] == plain[name][1]
     with pytest.raises(ValueError, match="generator_hidden_dim"):
         dataclasses.replace(TINY, generator_hidden_dim=0).validate()
+
+
+# ---------------------------------------------------------------------------- provenance, NaN guard, loggers
+def _steps(calls):
+    return lambda s, k, m: calls.append((s, k))
+
+
+def test_a_stage_reused_under_another_config_is_an_error_or_retrained_with_force(data_dir, tmp_path):
+    run = tmp_path / "run"
+    train_voila(data_dir, run, config=TINY, **QUIET)
+    plain = dataclasses.replace(TINY, transition_residual=False)
+    # the case: only the likelihood is retrained, but the other stages would be reused as they are
+    with pytest.raises(ValueError, match=r"diffusion checkpoint .* was trained with transition_residual=True, "
+                                         r"now transition_residual=False.*--force"):
+        train_voila(data_dir, run, stage="likelihood", config=plain, resume=False, **QUIET)
+    calls = []
+    train_voila(data_dir, run, config=plain, force=True, on_step=_steps(calls), **QUIET)
+    assert {s for s, _ in calls} == {"diffusion", "distill"}  # the likelihood does not depend on the field
+    assert calls[0] == ("diffusion", 1) and ("distill", 1) in calls
+    assert LearnedPOMDPModel.load(run / "learned_model.pt").transition_residual is False
+    for stage in ("diffusion", "distill"):
+        state = load_checkpoint(run / "checkpoints" / f"{stage}.pt", kind="stage")
+        assert state["provenance"]["config"]["transition_residual"] is False
+
+
+def test_retraining_the_teacher_invalidates_its_distillation(data_dir, tmp_path):
+    run = tmp_path / "run"
+    train_voila(data_dir, run, config=TINY, **QUIET)
+    old_teacher = load_checkpoint(run / "checkpoints" / "diffusion.pt", kind="stage")
+    train_voila(data_dir, run, stage="diffusion", config=dataclasses.replace(TINY, seed=1), resume=False, force=True,
+                **QUIET)
+    assert not (run / "checkpoints" / "distill.pt").exists()  # made from the old teacher: removed
+    calls = []
+    summary = train_voila(data_dir, run, config=dataclasses.replace(TINY, seed=1), force=True, on_step=_steps(calls),
+                          **QUIET)
+    assert [k for s, k in calls if s == "distill"] == list(range(1, TINY.distill_steps + 1))
+    distill = load_checkpoint(run / "checkpoints" / "distill.pt", kind="stage")
+    teacher = load_checkpoint(run / "checkpoints" / "diffusion.pt", kind="stage")
+    from torchrl_voila.io import state_checksum
+
+    assert distill["provenance"]["upstream"]["diffusion"] == state_checksum(teacher["networks"])
+    assert state_checksum(teacher["networks"]) != state_checksum(old_teacher["networks"])
+    assert summary["learned_model"] is not None
+
+
+def test_more_steps_continue_the_teacher_and_redo_the_distillation(data_dir, tmp_path):
+    run = tmp_path / "run"
+    train_voila(data_dir, run, config=TINY, **QUIET)
+    longer = dataclasses.replace(TINY, diffusion_steps=8, distill_steps=6, likelihood_steps=6)
+    calls = []
+    summary = train_voila(data_dir, run, config=longer, on_step=_steps(calls), **QUIET)  # `voila train --steps`
+    assert [k for s, k in calls if s == "diffusion"] == [7, 8]
+    assert [k for s, k in calls if s == "distill"] == list(range(1, 7))  # its teacher changed: from scratch
+    assert [k for s, k in calls if s == "likelihood"] == [5, 6]
+    assert summary["learned_model"] is not None
+
+
+def test_a_changed_data_set_is_named(tmp_path):
+    data = tmp_path / "data"
+    collect_transitions("floor_positioning", 256, data, envs_per_worker=8, frames_per_batch=128, progress=False,
+                        verbose=False)
+    config = dataclasses.replace(TINY, distill_steps=0, likelihood_steps=0)
+    train_voila(data, tmp_path / "run", config=config, **QUIET)
+    collect_transitions("floor_positioning", 384, data, envs_per_worker=8, frames_per_batch=128, progress=False,
+                        verbose=False)
+    with pytest.raises(ValueError, match=r"the data set .* \(256 transitions\), now .* \(384 transitions\)"):
+        train_voila(data, tmp_path / "run", config=config, **QUIET)
+
+
+def test_a_non_finite_loss_stops_training_and_nothing_non_finite_is_written(data_dir, tmp_path):
+    from torchrl_voila.trainers.training import TrainingDivergedError
+
+    run = tmp_path / "run"
+    wild = dataclasses.replace(TINY, learning_rate=1e6, grad_clip=None, diffusion_steps=20)
+    with pytest.raises(TrainingDivergedError, match=r"training stage 'diffusion' diverged at step \d+: the loss is "
+                                                    r"(nan|inf).*Lower learning_rate \(now 1e\+06\)"):
+        train_voila(data_dir, run, config=wild, **QUIET)
+    assert not (run / "learned_model.pt").exists()
+    path = run / "checkpoints" / "diffusion.pt"
+    if path.exists():  # a checkpoint from before the divergence holds finite weights only
+        state = load_checkpoint(path, kind="stage")
+        assert all(torch.isfinite(v).all() for net in state["networks"].values() for v in net.values()
+                   if v.is_floating_point())
+
+
+def test_a_constant_likelihood_is_detected():
+    from torchrl_voila.modules import LikelihoodModel
+    from torchrl_voila.trainers.stages import likelihood_spread
+
+    from tensordict import TensorDict
+
+    torch.manual_seed(0)
+    data = TensorDict({"next_state": torch.rand(64, 2), "action": torch.randint(9, (64,)),
+                       "observation": torch.rand(64, 4)}, [64])
+    net = LikelihoodModel(2, 9, 4, hidden_dim=8, num_layers=1)
+    assert likelihood_spread(net, data) > 1e-3
+    with torch.no_grad():
+        for p in net.parameters():
+            p.zero_()
+    assert likelihood_spread(net, data) < 1e-6
+
+
+def test_loggers_curves_and_one_trainer_per_run(data_dir, tmp_path):
+    import fcntl
+    import os
+
+    from torchrl.record.loggers import Logger
+
+    class Recorder(Logger):
+        def __init__(self):
+            super().__init__(exp_name="recorder", log_dir=str(tmp_path))
+            self.rows = []
+
+        def _create_experiment(self):
+            return None
+
+        def log_scalar(self, name, value, step=None):
+            self.rows.append((name, step))
+
+        def log_video(self, *args, **kwargs):
+            pass
+
+        def log_hparams(self, *args, **kwargs):
+            pass
+
+        def __repr__(self):
+            return "Recorder()"
+
+        def log_histogram(self, *args, **kwargs):
+            pass
+
+    recorder = Recorder()
+    summary = train_voila(data_dir, tmp_path / "run", config=TINY, progress=False, verbose=False, logger=recorder)
+    assert ("diffusion/loss_diffusion_transition", 2) in recorder.rows
+    assert ("likelihood/loss_likelihood_likelihood0", 4) in recorder.rows
+    png = tmp_path / "run" / "training_curves.png"
+    assert summary["training_curves"] == str(png) and png.read_bytes()[:4] == b"\x89PNG"
+    with pytest.raises(ValueError, match="logger must be a torchrl Logger"):
+        train_voila(data_dir, tmp_path / "run2", config=TINY, progress=False, verbose=False, logger="excel")
+    fd = os.open(tmp_path / "run" / ".lock", os.O_RDWR)
+    fcntl.flock(fd, fcntl.LOCK_EX)
+    try:
+        with pytest.raises(RuntimeError, match="another process is writing the training run"):
+            train_voila(data_dir, tmp_path / "run", config=TINY, **QUIET)
+    finally:
+        os.close(fd)
+
+
+def test_stage_checkpoints_are_sealed(data_dir, tmp_path):
+    run = tmp_path / "run"
+    train_voila(data_dir, run, config=dataclasses.replace(TINY, distill_steps=0, likelihood_steps=0), **QUIET)
+    path = run / "checkpoints" / "diffusion.pt"
+    payload = torch.load(path, weights_only=True)
+    assert len(payload["checksum"]) == 64
+    next(iter(payload["state"]["networks"]["transition_denoiser"].values())).view(-1)[0] += 1.0
+    torch.save(payload, path)
+    with pytest.raises(CheckpointError, match="diffusion.pt is damaged"):
+        train_voila(data_dir, run, config=TINY, **QUIET)

@@ -2,8 +2,11 @@
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 
-__all__ = ["STAGES", "STAGE_NETWORKS", "ARCHITECTURE_FIELDS", "TrainingConfig", "build_networks"]
+__all__ = ["STAGES", "STAGE_NETWORKS", "ARCHITECTURE_FIELDS", "STAGE_FIELDS", "TrainingConfig", "build_networks",
+           "stage_config"]
 
 STAGES = ("diffusion", "distill", "likelihood")
 #: Networks trained by each stage.
@@ -18,6 +21,18 @@ ARCHITECTURE_FIELDS = (
     "likelihood_fourier_features", "likelihood_fourier_scale", "likelihood_ensemble", "sampler_fourier_features",
     "sampler_fourier_scale", "generator_hidden_dim",
 )
+_OPTIMISATION = ("seed", "hidden_dim", "num_layers", "learning_rate", "lr_schedule", "lr_final_fraction", "grad_clip")
+_SAMPLER = ("batch_size", "transition_residual", "sampler_fourier_features", "sampler_fourier_scale")
+#: The config fields a stage's result depends on: a stage checkpoint records them (its
+#: provenance), and reusing it under other values is an error (or a retrain with ``force``).
+#: Step counts are not among them (a larger count continues a stage), nor are ``device``,
+#: ``checkpoint_every`` and ``log_every``.
+STAGE_FIELDS = {
+    "diffusion": _OPTIMISATION + _SAMPLER,
+    "distill": _OPTIMISATION + _SAMPLER + ("generator_hidden_dim", "num_ode_steps", "distill_noise_draws"),
+    "likelihood": _OPTIMISATION + ("likelihood_batch_size", "likelihood_cluster_size", "likelihood_neighbour_pool",
+                                   "likelihood_fourier_features", "likelihood_fourier_scale", "likelihood_ensemble"),
+}
 
 
 @dataclasses.dataclass
@@ -112,6 +127,20 @@ class TrainingConfig:
         if not 0.0 <= self.lr_final_fraction <= 1.0:
             raise ValueError(f"lr_final_fraction must be in [0, 1], got {self.lr_final_fraction}")
         return self
+
+
+def stage_config(config: TrainingConfig, stage: str) -> tuple[dict, str]:
+    """``(fields, hash)``: the :data:`STAGE_FIELDS` of ``stage`` in ``config`` and their SHA-256.
+
+    Examples:
+        >>> fields, digest = stage_config(TrainingConfig(), "likelihood")
+        >>> fields["likelihood_ensemble"], len(digest)
+        (3, 64)
+        >>> stage_config(TrainingConfig(likelihood_steps=1), "likelihood")[1] == digest  # steps continue a stage
+        True
+    """
+    fields = {name: getattr(config, name) for name in STAGE_FIELDS[stage]}
+    return fields, hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()
 
 
 # ---------------------------------------------------------------------------- networks

@@ -4,14 +4,19 @@ The loop samples minibatches from a :class:`~torchrl.data.TensorDictReplayBuffer
 (``RandomSampler``, or for the likelihood a :class:`~torchrl_voila.data.NeighbourhoodSampler`,
 with the stage's own ``torch.Generator``), sums the stage's ``loss_*`` entries, steps Adam,
 logs metrics, and every ``checkpoint_every`` steps (and at the end) writes networks,
-optimizer, step and RNG states atomically, so a resumed stage continues exactly where the
-uninterrupted one would be.
+optimizer, step, RNG states, the metric history and the stage's provenance atomically, so a
+resumed stage continues exactly where the uninterrupted one would be.
+
+A non-finite loss (or weights) stops the stage with :class:`TrainingDivergedError` naming the
+stage and step; nothing non-finite is ever checkpointed. A likelihood that ends constant (it
+tells no state from another) gets a warning.
 """
 from __future__ import annotations
 
 import dataclasses
 import math
 import time
+import warnings
 from pathlib import Path
 from typing import Callable
 
@@ -29,7 +34,11 @@ from torchrl_voila.trainers.checkpoint import (
 )
 from torchrl_voila.trainers.config import STAGE_NETWORKS, STAGES, TrainingConfig
 
-__all__ = ["train_stage", "fit_normalization", "restore_networks"]
+__all__ = ["TrainingDivergedError", "train_stage", "fit_normalization", "restore_networks", "likelihood_spread"]
+
+
+class TrainingDivergedError(RuntimeError):
+    """A training stage produced a non-finite loss or non-finite weights."""
 
 
 def _replay_buffer(data: TensorDict, batch_size: int, generator: torch.Generator, sampler=None) -> TensorDictReplayBuffer:
@@ -112,12 +121,14 @@ def train_stage(
     loggers: list,
     progress: bool,
     on_step: Callable | None,
+    provenance: dict | None = None,
 ) -> dict:
     """Train ``stage``'s networks (in ``nets``) on ``data`` to ``config.steps(stage)`` steps.
 
     ``teachers`` holds the frozen denoisers (and their checkpoint step) for ``distill``;
-    ``checkpoint`` is the stage's last checkpoint to resume from (``None``: start at step 0).
-    Returns the stage's steps, wall time, steps/s and last metrics.
+    ``checkpoint`` is the stage's last checkpoint to resume from (``None``: start at step 0);
+    ``provenance`` is written into every checkpoint. Returns the stage's steps, wall time,
+    steps/s and last metrics. Raises :class:`TrainingDivergedError` on a non-finite loss.
     """
     device = torch.device(config.device)
     total_steps = config.steps(stage)
@@ -145,15 +156,25 @@ def train_stage(
     optimizer = torch.optim.Adam(parameters, lr=config.learning_rate)
     generators = {"sampler": sample_rng, "loss": loss_rng}
 
-    step, wall_time, metrics = 0, 0.0, {}
+    step, wall_time, metrics, history = 0, 0.0, {}, []
     if checkpoint is not None:
         for name, net in trained.items():
             _load_weights(net, checkpoint, name, stage)
         optimizer.load_state_dict(checkpoint["optimizer"])
         restore_rng_state(checkpoint["rng"], generators)
         step, wall_time, metrics = checkpoint["step"], checkpoint["wall_time_s"], checkpoint["metrics"]
+        history = list(checkpoint.get("history", []))
+    saved_step = step
 
     def save(at_step: int, elapsed: float) -> None:
+        nonlocal saved_step
+        bad = [name for name, net in trained.items() if not all(torch.isfinite(p).all() for p in net.parameters())]
+        if bad:
+            raise TrainingDivergedError(
+                f"training stage {stage!r} diverged at step {at_step}: the weights of {', '.join(bad)} are not finite; "
+                f"nothing was saved ({_kept(saved_step)}). Lower learning_rate "
+                f"(now {config.learning_rate:g}) or keep grad_clip on"
+            )
         state = {
             "stage": stage,
             "step": at_step,
@@ -164,10 +185,13 @@ def train_stage(
             "config": dataclasses.asdict(config),
             "wall_time_s": elapsed,
             "metrics": metrics,
+            "history": history,
+            "provenance": provenance or {},
         }
         if stage == "distill":
             state["teacher_step"] = teachers["step"]
         save_checkpoint(checkpoint_path, state, kind="stage")
+        saved_step = at_step
 
     start_step, session_start = step, time.perf_counter()
     bar = tqdm(total=total_steps, initial=step, desc=f"train {stage}", disable=not progress, dynamic_ncols=True)
@@ -178,6 +202,12 @@ def train_stage(
             batches = batch.split(batch_size) if split_batch else [batch] * len(losses)
             outputs = {name: loss(part) for (name, loss), part in zip(losses.items(), batches)}
             total = sum(out[loss.loss_key] for out, loss in zip(outputs.values(), losses.values()))
+            if not torch.isfinite(total):  # before the update: the weights stay as they were
+                raise TrainingDivergedError(
+                    f"training stage {stage!r} diverged at step {step + 1}: the loss is {float(total.detach())}; "
+                    f"nothing was saved for it ({_kept(saved_step)}). Lower learning_rate "
+                    f"(now {config.learning_rate:g}) or keep grad_clip on"
+                )
             optimizer.zero_grad(set_to_none=True)
             total.backward()
             if config.grad_clip is not None:
@@ -191,6 +221,7 @@ def train_stage(
                     for name, out in outputs.items()
                     for key, value in out.items()
                 }
+                history.append([step, metrics])
                 for logger in loggers:
                     for key, value in metrics.items():
                         logger.log_scalar(f"{stage}/{key}", value, step=step)
@@ -204,6 +235,14 @@ def train_stage(
     session_time = time.perf_counter() - session_start
     for net in trained.values():
         net.eval()
+    if stage == "likelihood" and step > start_step:
+        spread = likelihood_spread(nets["likelihood"], data)
+        if spread < 1e-4:
+            warnings.warn(
+                f"training stage 'likelihood' ended with a constant likelihood (logits spread {spread:.2g} over the "
+                "data): it cannot tell states apart, and a filter using it keeps its prior. Retrain it (force) with "
+                "another learning_rate or seed", RuntimeWarning, stacklevel=2,
+            )
     session_steps = step - start_step
     return {
         "steps": step,
@@ -240,6 +279,22 @@ def set_learning_rate(optimizer: torch.optim.Optimizer, config: TrainingConfig, 
     lr = learning_rate_at(config, step, total_steps)
     for group in optimizer.param_groups:
         group["lr"] = lr
+
+
+def _kept(saved_step: int) -> str:
+    return f"the last checkpoint, step {saved_step}, is kept" if saved_step else "no checkpoint of this stage was written"
+
+
+@torch.no_grad()
+def likelihood_spread(likelihood: torch.nn.Module, data: TensorDict, rows: int = 1024) -> float:
+    """Standard deviation of ``l(s', a, o)`` over up to ``rows`` data tuples, matched and shuffled.
+
+    Zero (to float precision) means the likelihood is constant: it weighs every particle alike.
+    """
+    part = data[: min(rows, data.batch_size[0])]
+    observation = torch.cat([part["observation"], part["observation"].roll(1, 0)])
+    logits = likelihood(part["next_state"].repeat(2, 1), part["action"].repeat(2), observation)
+    return float(logits.float().std()) if logits.numel() > 1 else 0.0
 
 
 # ---------------------------------------------------------------------------- weights and statistics

@@ -14,17 +14,27 @@ Minibatches come from a :class:`~torchrl.data.TensorDictReplayBuffer` (``RandomS
 its own ``torch.Generator``). Every ``checkpoint_every`` steps, and at a stage's end, the
 stage's networks, optimizer, step and RNG states are written atomically to
 ``RUN/checkpoints/<stage>.pt``; a later call resumes from there and reproduces an
-uninterrupted run bit for bit. Metrics go to TorchRL loggers (CSV under ``RUN/logs``, plus
-TensorBoard when installed); tqdm shows progress. When all three stages are trained,
+uninterrupted run bit for bit. Metrics go to any TorchRL :class:`~torchrl.record.loggers.Logger`
+(default: CSV under ``RUN/logs``, plus TensorBoard when installed) and, as curves, to
+``RUN/training_curves.png``; tqdm shows progress. When all three stages are trained,
 ``RUN/learned_model.pt`` is written, which :meth:`LearnedPOMDPModel.load` restores.
+
+Provenance: every stage checkpoint records the data set's checksum, the stage's config
+fields (:data:`~torchrl_voila.trainers.config.STAGE_FIELDS`) and their hash, and for
+``distill`` the checksum of its diffusion teacher's networks. A stage reused (skipped or
+continued) under a different provenance is a :class:`ProvenanceError` naming what differs,
+or, with ``force=True``, is retrained. Training ``diffusion`` invalidates (removes) the
+``distill`` checkpoint distilled from the old teacher, so it is retrained too.
 
 Run folder::
 
-    RUN/config.json              # data set, problem, architecture (checked on resume)
-    RUN/checkpoints/<stage>.pt   # latest checkpoint of each stage
+    RUN/config.json              # data set, problem, config of the latest call
+    RUN/checkpoints/<stage>.pt   # latest checkpoint of each stage, with its provenance
     RUN/logs/scalars/*.csv       # metrics
+    RUN/training_curves.png      # loss curves of every stage
     RUN/training_summary.json    # steps, wall time, steps/s and final metrics per stage
     RUN/learned_model.pt         # the model for planning
+    RUN/.lock                    # held by the one training process (fcntl)
 """
 from __future__ import annotations
 
@@ -36,40 +46,62 @@ from typing import Any, Callable
 
 import torch
 
-from torchrl_voila.data.atomic import atomic_write_json
 from torchrl_voila.data.codec import SpecCodec, flatten_transitions
 from torchrl_voila.data.collection import load_transitions, read_manifest
 from torchrl_voila.envs.learned import LearnedPOMDPModel
 from torchrl_voila.envs.registry import make_model
+from torchrl_voila.io.atomic import atomic_write_json
+from torchrl_voila.io.fileformat import state_checksum
+from torchrl_voila.io.lock import FolderLockedError, folder_lock
 from torchrl_voila.trainers.checkpoint import CheckpointError, load_checkpoint
-from torchrl_voila.trainers.config import (
-    ARCHITECTURE_FIELDS,
-    STAGE_NETWORKS,
-    STAGES,
-    TrainingConfig,
-    build_networks,
-)
-from torchrl_voila.trainers.stages import fit_normalization, restore_networks, train_stage
+from torchrl_voila.trainers.config import STAGE_NETWORKS, STAGES, TrainingConfig, build_networks, stage_config
+from torchrl_voila.trainers.curves import plot_training_curves
+from torchrl_voila.trainers.stages import TrainingDivergedError, fit_normalization, restore_networks, train_stage
 
-__all__ = ["STAGES", "STAGE_NETWORKS", "TrainingConfig", "build_networks", "train_voila"]
+__all__ = ["STAGES", "STAGE_NETWORKS", "ProvenanceError", "TrainingConfig", "TrainingDivergedError", "build_networks",
+           "train_voila"]
+
+#: ``logger=`` names: each a TorchRL logger (``"auto"``: CSV, plus TensorBoard when installed)
+LOGGER_KINDS = ("auto", "csv", "tensorboard", "wandb", "mlflow", "none")
+
+
+class ProvenanceError(ValueError):
+    """A trained stage was made from other data, another config or another upstream stage."""
 
 
 # ---------------------------------------------------------------------------- helpers
-def _make_loggers(run_dir: Path, kind: str) -> list:
+def _make_loggers(run_dir: Path, logger) -> list:
+    """TorchRL loggers from ``logger``: a :class:`~torchrl.record.loggers.Logger`, a list of them, or a name."""
+    from torchrl.record.loggers import Logger, get_logger
     from torchrl.record.loggers.csv import CSVLogger
 
-    if kind == "none":
+    if isinstance(logger, Logger):
+        return [logger]
+    if isinstance(logger, (list, tuple)) and all(isinstance(item, Logger) for item in logger):
+        return list(logger)
+    if logger is None or logger == "none":
         return []
-    loggers = [CSVLogger(exp_name="logs", log_dir=str(run_dir))]
-    if kind == "auto":
-        try:
-            import tensorboard  # noqa: F401
-            from torchrl.record.loggers.tensorboard import TensorboardLogger
+    if logger not in LOGGER_KINDS:
+        raise ValueError(f"logger must be a torchrl Logger, a list of them, or one of {LOGGER_KINDS}; got {logger!r}")
+    if logger in ("auto", "csv"):
+        loggers = [CSVLogger(exp_name="logs", log_dir=str(run_dir))]
+        if logger == "auto":
+            try:
+                import tensorboard  # noqa: F401
+                from torchrl.record.loggers.tensorboard import TensorboardLogger
 
-            loggers.append(TensorboardLogger(exp_name="tensorboard", log_dir=str(run_dir)))
-        except ImportError:
-            pass
-    return loggers
+                loggers.append(TensorboardLogger(exp_name="tensorboard", log_dir=str(run_dir)))
+            except ImportError:
+                pass
+        return loggers
+    try:
+        return [get_logger(logger, logger_name=str(run_dir / logger), experiment_name="logs")]
+    except ImportError as exc:
+        raise ValueError(f"logger {logger!r} needs a package that is not installed ({exc}); pip install it") from exc
+
+
+#: the stage whose trained networks a stage is made from
+DEPENDS_ON = {"distill": "diffusion"}
 
 
 class _RunState:
@@ -82,6 +114,15 @@ class _RunState:
     def checkpoint_path(self, stage: str) -> Path:
         return self.checkpoints / f"{stage}.pt"
 
+    def invalidate_below(self, stage: str) -> list[str]:
+        """Remove the checkpoints made from ``stage``'s networks (distill from diffusion)."""
+        removed = []
+        for below in DEPENDS_ON:
+            if DEPENDS_ON[below] == stage and self.checkpoint_path(below).exists():
+                self.checkpoint_path(below).unlink()
+                removed.append(below)
+        return removed
+
     def load_stage(self, stage: str, device) -> dict | None:
         path = self.checkpoint_path(stage)
         if not path.exists():
@@ -92,27 +133,37 @@ class _RunState:
         return state
 
 
-def _check_run_config(run: _RunState, record: dict, resume: bool) -> None:
-    path = run.dir / "config.json"
-    if path.exists() and resume:
-        try:
-            previous = json.loads(path.read_text())
-        except ValueError as exc:
-            raise CheckpointError(f"corrupt run config {path}: {exc}") from exc
-        previous.setdefault("data_collection_kwargs", {})  # runs from before the option
-        for field in ("problem", "problem_kwargs", "data_collection_kwargs", "data_num_transitions", "data_seed"):
-            if previous.get(field) != record[field]:
-                raise ValueError(
-                    f"{run.dir} was trained on data with {field}={previous.get(field)!r}, but the data given "
-                    f"has {field}={record[field]!r}; use another run folder"
-                )
-        for field in ARCHITECTURE_FIELDS:
-            if previous["config"].get(field) != record["config"][field]:
-                raise ValueError(
-                    f"{run.dir} was trained with {field}={previous['config'].get(field)!r}, now "
-                    f"{field}={record['config'][field]!r}; use another run folder (or the same setting)"
-                )
-    atomic_write_json(path, record)
+def _networks_checksum(checkpoint: dict) -> str:
+    return state_checksum(checkpoint["networks"])
+
+
+def _provenance(stage: str, config: TrainingConfig, data: dict, upstream: dict) -> dict:
+    fields, digest = stage_config(config, stage)
+    return {"data": data, "config": fields, "config_hash": digest, "upstream": upstream}
+
+
+def _short(value) -> str:
+    return f"{value[:12]}..." if isinstance(value, str) and len(value) == 64 else repr(value)
+
+
+def _differences(recorded: dict | None, expected: dict) -> list[str]:
+    """What differs between a checkpoint's provenance and this call's, in words ("" when alike)."""
+    if not recorded:
+        return ["no provenance (a checkpoint of an older torchrl_voila)"]
+    out = []
+    old_data, new_data = recorded.get("data", {}), expected["data"]
+    if old_data.get("checksum") != new_data["checksum"]:
+        out.append(f"the data set {_short(old_data.get('checksum'))} ({old_data.get('num_transitions')} transitions), "
+                   f"now {_short(new_data['checksum'])} ({new_data['num_transitions']} transitions)")
+    if recorded.get("config_hash") != expected["config_hash"]:
+        old_config = recorded.get("config", {})
+        for field, value in expected["config"].items():
+            if old_config.get(field, "<absent>") != value:
+                out.append(f"{field}={old_config.get(field, '<absent>')!r}, now {field}={value!r}")
+    for name, value in expected["upstream"].items():
+        if recorded.get("upstream", {}).get(name) != value:
+            out.append(f"the {name} networks {_short(recorded.get('upstream', {}).get(name))}, now {_short(value)}")
+    return out
 
 
 def train_voila(
@@ -124,7 +175,8 @@ def train_voila(
     resume: bool = True,
     progress: bool = True,
     verbose: bool = True,
-    logger: str = "auto",
+    logger: Any = "auto",
+    force: bool = False,
     on_step: Callable[[str, int, dict], None] | None = None,
 ) -> dict[str, Any]:
     """Train the VOiLA model on the data set at ``data_dir`` into the run folder ``run_dir``.
@@ -137,8 +189,36 @@ def train_voila(
         resume: continue from the stages' checkpoints (a trained stage is skipped; a larger
             step count continues it). ``False`` retrains the selected stages from scratch.
         progress: tqdm bars. verbose: print a per-stage line.
-        logger: ``"auto"`` (CSV, plus TensorBoard when installed), ``"csv"`` or ``"none"``.
+        logger: a TorchRL :class:`~torchrl.record.loggers.Logger` (or a list of them), or one
+            of ``"auto"`` (CSV, plus TensorBoard when installed), ``"csv"``, ``"tensorboard"``,
+            ``"wandb"``, ``"mlflow"``, ``"none"``.
+        force: retrain every stage whose checkpoint's provenance (data set, stage config,
+            upstream networks) differs from this call's, instead of raising :class:`ProvenanceError`.
         on_step: ``on_step(stage, step, metrics)`` after every optimizer step (hooks, tests).
+
+    Raises:
+        ProvenanceError: a stage to reuse was trained on other data, config or teacher.
+        TrainingDivergedError: a non-finite loss (nothing non-finite is checkpointed).
+
+    Examples:
+        A custom TorchRL logger receives every stage's metrics:
+
+        >>> import tempfile
+        >>> from torchrl.record.loggers.csv import CSVLogger
+        >>> from torchrl_voila.data import collect_transitions
+        >>> folder = tempfile.mkdtemp()
+        >>> _ = collect_transitions("floor_positioning", 64, f"{folder}/data", envs_per_worker=8,
+        ...                         progress=False, verbose=False)
+        >>> tiny = TrainingConfig(diffusion_steps=2, distill_steps=2, likelihood_steps=2, batch_size=16,
+        ...                       likelihood_batch_size=8, hidden_dim=8, num_layers=1, num_ode_steps=2,
+        ...                       distill_noise_draws=1, log_every=1, likelihood_ensemble=1)
+        >>> logger = CSVLogger(exp_name="mine", log_dir=f"{folder}/logs")
+        >>> summary = train_voila(f"{folder}/data", f"{folder}/run", config=tiny, logger=logger,
+        ...                       progress=False, verbose=False)
+        >>> sorted(p.name for p in (Path(folder) / "logs" / "mine" / "scalars" / "likelihood").iterdir())
+        ['likelihood_accuracy.csv', 'loss_likelihood.csv']
+        >>> (Path(folder) / "run" / "training_curves.png").is_file()
+        True
 
     Returns:
         The training summary (also in ``RUN/training_summary.json``): per stage steps, wall
@@ -148,11 +228,19 @@ def train_voila(
     config = (config or TrainingConfig()).validate()
     if stage != "all" and stage not in STAGES:
         raise ValueError(f"stage must be 'all' or one of {STAGES}, got {stage!r}")
-    if logger not in ("auto", "csv", "none"):
-        raise ValueError(f"logger must be 'auto', 'csv' or 'none', got {logger!r}")
     data_dir, run = Path(data_dir), _RunState(Path(run_dir))
     manifest = read_manifest(data_dir)
     run.dir.mkdir(parents=True, exist_ok=True)
+    try:
+        with folder_lock(run.dir, what="training run"):
+            return _train_locked(data_dir, run, manifest, stage, config, resume, progress, verbose, logger, force,
+                                 on_step)
+    except FolderLockedError as exc:
+        raise RuntimeError(str(exc)) from None
+
+
+def _train_locked(data_dir, run, manifest, stage, config, resume, progress, verbose, logger, force, on_step):
+    loggers = _make_loggers(run.dir, logger)  # an unusable logger fails before any work
     record = {
         "data_dir": str(data_dir.resolve()),
         "problem": manifest["problem"],
@@ -160,9 +248,9 @@ def train_voila(
         "data_collection_kwargs": manifest.get("collection_kwargs", {}),
         "data_num_transitions": manifest["num_transitions"],
         "data_seed": manifest["seed"],
+        "data_checksum": manifest["checksum"],
         "config": dataclasses.asdict(config),
     }
-    _check_run_config(run, record, resume)
 
     task_model = make_model(manifest["problem"], **manifest["problem_kwargs"])
     # Late in training, tiny gradients and Adam moments turn denormal, which made CPU training
@@ -172,33 +260,56 @@ def train_voila(
     try:
         with torch.random.fork_rng(devices=[]):  # leave the caller's global RNG as it was
             return _run_stages(data_dir, run, manifest, task_model, stage, config, resume, progress, verbose,
-                               logger, on_step)
+                               loggers, force, record, on_step)
     finally:
         if flush_denormal:
             torch.set_flush_denormal(False)
 
 
-def _run_stages(data_dir, run, manifest, task_model, stage, config, resume, progress, verbose, logger, on_step):
+def _run_stages(data_dir, run, manifest, task_model, stage, config, resume, progress, verbose, loggers, force,
+                record, on_step):
     """The body of :func:`train_voila`: data, networks, the stages in order, the final model."""
     device = torch.device(config.device)
     state_codec, observation_codec = SpecCodec(task_model.state_spec), SpecCodec(task_model.observation_spec)
     torch.manual_seed(config.seed)
-    data = flatten_transitions(load_transitions(data_dir)[:], state_codec, observation_codec).to(device)
+    buffer = load_transitions(data_dir)  # verified against its checksums, mapped read-only
+    data_info = {"checksum": buffer.checksum, "num_transitions": len(buffer), "problem": manifest["problem"]}
+    # the learning tuples: four float columns derived from the raw rows (the raw data set stays on disk)
+    data = flatten_transitions(buffer.storage[:], state_codec, observation_codec).to(device)
+    del buffer
     # What f_T's diffusion model samples: the step s' - s, or s' itself.
     data["transition_target"] = data["next_state"] - data["state"] if config.transition_residual else data["next_state"]
     built = build_networks(state_codec.dim, observation_codec.dim, task_model.num_actions, config)
     nets = {name: net for name, (net, _) in built.items()}
     network_kwargs = {name: kwargs for name, (_, kwargs) in built.items()}
-    loggers = _make_loggers(run.dir, logger)
 
     summary_path = run.dir / "training_summary.json"
     summary = json.loads(summary_path.read_text()) if summary_path.exists() and resume else {}
+    if not isinstance(summary, dict):
+        raise CheckpointError(f"{summary_path} is not a training summary; move it away")
     summary.setdefault("stages", {})
     selected = STAGES if stage == "all" else (stage,)
     for name in STAGES:
+        upstream = {}
+        if name in DEPENDS_ON:
+            teacher = run.load_stage(DEPENDS_ON[name], device)
+            upstream = {DEPENDS_ON[name]: _networks_checksum(teacher) if teacher is not None else None}
+        provenance = _provenance(name, config, data_info, upstream)
         checkpoint = run.load_stage(name, device) if (resume or name not in selected) else None
+        retrain = name in selected
+        if checkpoint is not None:
+            differences = _differences(checkpoint.get("provenance"), provenance)
+            if differences and not force:
+                raise ProvenanceError(
+                    f"the {name} checkpoint {run.checkpoint_path(name)} was trained with {'; '.join(differences)}. "
+                    f"Pass force=True (voila train --force) to retrain {name}, or use another run folder"
+                )
+            if differences:
+                if verbose:
+                    print(f"stage {name}: retrained (--force): {'; '.join(differences)}")
+                checkpoint, retrain = None, True
         done = checkpoint is not None and checkpoint["step"] >= config.steps(name)
-        if name not in selected or done:
+        if not retrain or done:
             if checkpoint is not None:
                 restore_networks(nets, checkpoint, name)
                 if name in selected and verbose:
@@ -218,25 +329,29 @@ def _run_stages(data_dir, run, manifest, task_model, stage, config, resume, prog
                 "observation_denoiser": nets["observation_denoiser"].requires_grad_(False),
                 "step": teacher_ckpt["step"],
             }
-            if checkpoint is not None and checkpoint.get("teacher_step") != teacher_ckpt["step"]:
-                raise RuntimeError(
-                    f"the distill checkpoint {run.checkpoint_path('distill')} was made with a diffusion teacher "
-                    f"at step {checkpoint.get('teacher_step')}, the diffusion checkpoint is now at step "
-                    f"{teacher_ckpt['step']}: retrain distill (resume=False / --no-resume --stage distill)"
-                )
+        removed = run.invalidate_below(name)  # made from the networks about to change
+        if removed and verbose:
+            print(f"stage {name}: removed the {', '.join(removed)} checkpoint made from its old networks")
         if checkpoint is None:
             fit_normalization(nets, data, name)
         result = train_stage(
-            name, data, nets, teachers, config, run.checkpoint_path(name), checkpoint, loggers, progress, on_step
+            name, data, nets, teachers, config, run.checkpoint_path(name), checkpoint, loggers, progress, on_step,
+            provenance=provenance,
         )
         summary["stages"][name] = result
+        for below in (b for b, above in DEPENDS_ON.items() if above == name):
+            summary["stages"].pop(below, None)
         if verbose:
             rate = f", {result['steps_per_s']} steps/s" if result["steps_per_s"] else ""
             print(f"stage {name}: {result['steps']} steps in {result['wall_time_s']:.1f} s{rate}; {result['metrics']}")
         atomic_write_json(summary_path, summary)
+    atomic_write_json(run.dir / "config.json", record)  # after the checks: the config this folder now holds
 
     summary["learned_model"] = None
     finals = {name: run.load_stage(name, device) for name in STAGES}
+    histories = {name: ckpt.get("history", []) for name, ckpt in finals.items() if ckpt is not None}
+    if any(histories.values()):
+        summary["training_curves"] = str(plot_training_curves(histories, run.dir / "training_curves.png"))
     if all(ckpt is not None and ckpt["step"] >= ckpt["total_steps"] for ckpt in finals.values()):
         for name in STAGES:
             restore_networks(nets, finals[name], name)
@@ -250,7 +365,7 @@ def _run_stages(data_dir, run, manifest, task_model, stage, config, resume, prog
             transition_residual=config.transition_residual,
             device=device,
         )
-        model.save(run.dir / "learned_model.pt")
+        summary["learned_model_checksum"] = model.save(run.dir / "learned_model.pt")
         summary["learned_model"] = str(run.dir / "learned_model.pt")
         if verbose:
             print(f"learned model written to {summary['learned_model']}")
