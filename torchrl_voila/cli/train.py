@@ -44,7 +44,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=None,
                         help="torch CPU threads (default: torch's; 1 is fastest on a busy shared CPU)")
     parser.add_argument("--no-resume", action="store_true", help="retrain the selected stages from scratch")
-    parser.add_argument("--logger", default="auto", choices=["auto", "csv", "none"])
+    parser.add_argument("--force", action="store_true",
+                        help="retrain any stage whose checkpoint was made from other data, another stage config or "
+                             "another teacher (default: refuse and name what differs)")
+    parser.add_argument("--logger", default="auto", choices=["auto", "csv", "tensorboard", "wandb", "mlflow", "none"],
+                        help="TorchRL logger for the metrics (auto: CSV, plus TensorBoard when installed)")
     parser.add_argument("--no-progress", action="store_true", help="hide progress bars")
 
 
@@ -79,6 +83,7 @@ def run(args: argparse.Namespace) -> int:
         resume=not args.no_resume,
         progress=not args.no_progress,
         logger=args.logger,
+        force=args.force,
     )
     if summary["learned_model"] is None:
         print("no learned model yet: not every stage is trained; run `voila train --stage all` on this folder")
