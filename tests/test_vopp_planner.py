@@ -186,15 +186,15 @@ def test_single_action_value_is_exact():
     check_tree_invariants(tree)
 
 
-@pytest.mark.parametrize("single_expansion,declare_keys", [(True, True), (False, True), (True, False)])
-def test_partial_termination_at_the_last_depth(single_expansion, declare_keys):
+@pytest.mark.parametrize("expansion,declare_keys", [("single", True), ("paper", True), ("single", False)])
+def test_partial_termination_at_the_last_depth(expansion, declare_keys):
     # The coin's side terminates exactly at the last search level, the other side goes on to
     # the frontier (the official VOPP code crashed there). Leaf 0: the value is exact either way.
     depth = 4
     model = CoinChain(num_actions=3, terminal_step=depth, leaf=0.0, discount=0.9, declare_keys=declare_keys)
     belief = model.initial_belief(200).unsqueeze(0)
     action, info, tree = run(model, belief, num_iterations=8, num_simulations=400, max_depth=depth,
-                             single_expansion=single_expansion, return_tree=True)
+                             expansion=expansion, return_tree=True)
     assert info["search_depth"].item() == depth
     assert tree.dense_children == declare_keys
     # Exact up to the policy's residual mass on never-tried actions (valued at the leaf, 0).
@@ -208,7 +208,7 @@ def test_partial_termination_at_the_last_depth(single_expansion, declare_keys):
     # is worth gamma^depth * L more.
     model.leaf = 10.0
     _, info = run(model, belief, num_iterations=8, num_simulations=2000, max_depth=depth,
-                  single_expansion=single_expansion)
+                  expansion=expansion)
     expected = discounted_ones(depth, 0.9) + 0.5 * 0.9**depth * 10.0
     assert info["root_value"].item() == pytest.approx(expected, abs=0.25)
 

@@ -1,6 +1,7 @@
-"""Planners: VOPP, POMCP and the random baseline, all belief-tracking TorchRL policies."""
+"""Planners: VOPP, POMCP, the one-step-lookahead and random baselines, all belief-tracking TorchRL policies."""
 from torchrl_voila.planners.random import RandomPlanner
+from torchrl_voila.planners.greedy import GreedyPlanner
 from torchrl_voila.planners.pomcp import POMCPPlanner
 from torchrl_voila.planners.vopp import VOPPConfig, VOPPPlanner, plan
 
-__all__ = ["RandomPlanner", "POMCPPlanner", "VOPPPlanner", "VOPPConfig", "plan"]
+__all__ = ["GreedyPlanner", "RandomPlanner", "POMCPPlanner", "VOPPPlanner", "VOPPConfig", "plan"]

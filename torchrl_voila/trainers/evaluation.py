@@ -61,6 +61,7 @@ PLANNERS: dict[str, PlannerEntry] = {
     "vopp": PlannerEntry("torchrl_voila.planners:VOPPPlanner"),
     "pomcp": PlannerEntry("torchrl_voila.planners:POMCPPlanner"),
     "random": PlannerEntry("torchrl_voila.planners:RandomPlanner", uses_budget=False),
+    "greedy": PlannerEntry("torchrl_voila.planners:GreedyPlanner", uses_budget=False),
 }
 
 
@@ -117,7 +118,7 @@ def build_planner(planner: str | Callable, model, *, seed: int = 0, **planner_kw
         >>> build_planner("nope", make_model("tiger"))
         Traceback (most recent call last):
         ...
-        KeyError: "unknown planner 'nope'; known planners: pomcp, random, vopp"
+        KeyError: "unknown planner 'nope'; known planners: greedy, pomcp, random, vopp"
     """
     if isinstance(planner, str):
         cls = resolve_planner(planner)

@@ -72,10 +72,13 @@ from tensordict import TensorDictBase
 from torchrl_voila.envs.model import POMDPModel
 from torchrl_voila.modules.belief_policy import BeliefPolicy
 from torchrl_voila.planners.vopp.backup import backup_tree
-from torchrl_voila.planners.vopp.search import simulate, take_rows
+from torchrl_voila.planners.vopp.search import allocate_root_actions, root_policy, simulate, take_rows
 from torchrl_voila.planners.vopp.tree import VOPPTree, edge_segments, empty_tree
 
-__all__ = ["DIAGNOSTIC_KEYS", "VOPPConfig", "VOPPPlanner", "cpu_threads", "default_config", "plan", "root_action"]
+__all__ = [
+    "DIAGNOSTIC_KEYS", "EXPANSIONS", "FINAL_ACTIONS", "VOPPConfig", "VOPPPlanner", "cpu_threads", "default_config",
+    "plan", "root_action", "select_root_action",
+]
 
 #: Diagnostics written by :class:`VOPPPlanner` (each ``[B]``).
 DIAGNOSTIC_KEYS = (
@@ -84,6 +87,10 @@ DIAGNOSTIC_KEYS = (
 )
 
 _UNKNOWN_OBSERVATION_BASE = 2**31
+#: ``VOPPConfig.expansion`` values.
+EXPANSIONS = ("single", "paper")
+#: ``VOPPConfig.final_action`` values.
+FINAL_ACTIONS = ("psi", "q", "visits")
 
 
 @dataclass
@@ -98,9 +105,19 @@ class VOPPConfig:
         num_iterations: iteration cap (None: no cap). With neither limit, 1 s.
         max_depth: deepest search level (None: the model's ``max_episode_steps``).
         depth_alpha, depth_beta: iteration ``k`` searches to ``floor(beta * k**alpha) + 1``.
-        single_expansion: a simulation ends at the first node it creates, valued by
-            ``model.leaf_value`` (True, default); False: it goes on to the depth limit,
-            creating a node per level (the official VOPP code).
+        expansion: ``"single"``: a simulation ends at the first node it creates, valued by
+            ``model.leaf_value``; ``"paper"``: it goes on to the depth limit, creating a node
+            per level (the paper's and the official VOPP code's scheme).
+        common_particles: the root level's actions are shared out systematically over each
+            iteration's simulations and every action meets the same particles
+            (:func:`~torchrl_voila.planners.vopp.search.allocate_root_actions`); False: each
+            simulation draws its own particle and samples its root action (eq. 5).
+        root_uniform_share: with ``common_particles``, the share of the root simulations
+            spread uniformly over the actions (the rest follow the root's policy).
+        final_action: the executed action: ``"psi"``, ``argmax_a Psi(root, a)``; ``"q"``,
+            the best root ``Q(root, a)`` among the actions with at least
+            ``final_visit_floor`` times the most visited action's visits; ``"visits"``, the
+            most visited root action.
         widening_k, widening_alpha: progressive widening for continuous observations (models
             without ``observation_key``): an edge has at most ``max(1, k * N(b, a)**alpha)``
             observation children.
@@ -120,7 +137,11 @@ class VOPPConfig:
     max_depth: int | None = None
     depth_alpha: float = 1.0
     depth_beta: float = 1.0
-    single_expansion: bool = True
+    expansion: str = "single"
+    common_particles: bool = False
+    root_uniform_share: float = 0.0
+    final_action: str = "psi"
+    final_visit_floor: float = 0.1
     widening_k: float = 1.0
     widening_alpha: float = 0.5
     max_nodes: int = 1 << 22
@@ -148,6 +169,13 @@ class VOPPConfig:
         if not self.widening_k > 0 or not 0 <= self.widening_alpha <= 1:
             raise ValueError(f"widening_k must be > 0 and widening_alpha in [0, 1], got {self.widening_k}, "
                              f"{self.widening_alpha}")
+        if self.expansion not in EXPANSIONS:
+            raise ValueError(f"expansion must be one of {EXPANSIONS}, got {self.expansion!r}")
+        if self.final_action not in FINAL_ACTIONS:
+            raise ValueError(f"final_action must be one of {FINAL_ACTIONS}, got {self.final_action!r}")
+        if not 0 <= self.root_uniform_share <= 1 or not 0 <= self.final_visit_floor <= 1:
+            raise ValueError(f"root_uniform_share and final_visit_floor must lie in [0, 1], got "
+                             f"{self.root_uniform_share}, {self.final_visit_floor}")
         if not self.depth_alpha >= 0 or not self.depth_beta >= 0:
             raise ValueError(f"depth_alpha and depth_beta must be >= 0, got {self.depth_alpha}, {self.depth_beta}")
 
@@ -215,6 +243,40 @@ def root_action(tree: VOPPTree) -> tuple[torch.Tensor, torch.Tensor]:
     take_unvisited = (degree < num_actions) & ((default > best) | ((default == best) & (first_unvisited < best_action)))
     action = torch.where(take_unvisited, first_unvisited, best_action)
     return action, torch.where(take_unvisited, default, best)
+
+
+def select_root_action(tree: VOPPTree, rule: str = "psi", *, discount: float = 1.0,
+                       visit_floor: float = 0.1) -> torch.Tensor:
+    """The action to execute per root by ``rule`` (``VOPPConfig.final_action``).
+
+    ``"psi"``: :func:`root_action`. ``"q"``: the largest ``Q(root, a) = (R_sum + gamma sum_o N
+    V) / N`` among the actions visited at least ``visit_floor`` times as often as the most
+    visited one (a rarely tried action's lucky estimate does not win). ``"visits"``: the most
+    visited action. Ties go to the lowest action id; a root without a visited action falls
+    back to :func:`root_action`.
+    """
+    fallback, _ = root_action(tree)
+    if rule == "psi":
+        return fallback
+    num_roots, num_actions = tree.num_roots, tree.num_actions
+    roots = torch.arange(num_roots, device=tree.node_value.device)
+    _, _, owner, edges = edge_segments(tree, roots)
+    visits = tree.edge_visits.index_select(0, edges)
+    if rule == "visits":
+        score = visits
+        eligible = visits > 0
+    else:
+        q = (tree.edge_reward_sum.index_select(0, edges)
+             + discount * tree.edge_child_value_sum.index_select(0, edges)) / visits.clamp(min=1)
+        most = torch.zeros(num_roots, dtype=visits.dtype, device=roots.device).scatter_reduce_(
+            0, owner, visits, "amax", include_self=True)
+        eligible = (visits > 0) & (visits >= visit_floor * most.index_select(0, owner))
+        score = q
+    table = torch.full((num_roots * num_actions,), -math.inf, dtype=score.dtype, device=roots.device)
+    table.index_copy_(0, owner * num_actions + tree.edge_action.index_select(0, edges),
+                      torch.where(eligible, score, -math.inf))
+    best, action = table.view(num_roots, num_actions).max(1)
+    return torch.where(torch.isfinite(best), action, fallback)
 
 
 # ---------------------------------------------------------------------- planning
@@ -322,11 +384,17 @@ def _plan(model, belief, config, generator):
     while True:
         depth = min(int(config.depth_beta * iteration**config.depth_alpha) + 1, max_depth)
         particles = torch.randint(num_particles, (num_roots, num_sims), device=device, generator=generator)
+        first_actions = None
+        if config.common_particles:
+            first_actions, block = allocate_root_actions(root_policy(tree, config.eta), num_sims,
+                                                         config.root_uniform_share, generator)
+            particles = particles.gather(1, block.view(num_roots, num_sims))
         state = take_rows(particles_flat, (particles + row_offset).reshape(-1))
         search_deadline = deadline - backup_seconds if deadline is not None else None
         record = simulate(tree, model, state, sim_root, depth, eta=config.eta, generator=generator,
-                          single_expansion=config.single_expansion, widening_k=config.widening_k,
-                          widening_alpha=config.widening_alpha, deadline=search_deadline, synchronize=synchronize)
+                          single_expansion=config.expansion == "single", widening_k=config.widening_k,
+                          widening_alpha=config.widening_alpha, deadline=search_deadline, synchronize=synchronize,
+                          root_actions=first_actions)
         backup_start = time.perf_counter()
         backup_tree(tree, record.touched, eta=config.eta, discount=float(model.discount))
         if synchronize is not None:
@@ -341,7 +409,8 @@ def _plan(model, belief, config, generator):
                 synchronize()
             if time.perf_counter() >= deadline:
                 break
-    action, _ = root_action(tree)
+    action = select_root_action(tree, config.final_action, discount=float(model.discount),
+                                visit_floor=config.final_visit_floor)
     num_nodes = tree.num_nodes
     node_root = tree.node_root[:num_nodes]
     tree_size = torch.bincount(node_root, minlength=num_roots)
@@ -370,46 +439,38 @@ class VOPPPlanner(BeliefPolicy):
 
     Args:
         model: the POMDP model (moved to ``device``).
-        eta, num_simulations, num_particles, time_budget, num_iterations, max_depth,
-            depth_alpha, depth_beta: override :func:`default_config` (see :class:`VOPPConfig`).
-        config: a full :class:`VOPPConfig` instead of the defaults.
+        config: a full :class:`VOPPConfig` instead of :func:`default_config`.
         device: where the belief and the tree live (default: the model's device).
         seed: seed of the policy's generator (belief filter and planning).
         generator: use this generator instead of a seeded one.
-        **kwargs: passed to :class:`~torchrl_voila.modules.BeliefPolicy` (keys, filter).
+        **kwargs: any :class:`VOPPConfig` field (``eta``, ``num_simulations``,
+            ``time_budget``, ``expansion``, ``final_action``, ...) overrides the config; the
+            rest goes to :class:`~torchrl_voila.modules.BeliefPolicy` (keys, filter).
 
     Examples:
         >>> from torchrl_voila.envs import make
         >>> env = make("tiger", batch_size=[2], seed=0)
-        >>> policy = VOPPPlanner(env.model, num_iterations=3, num_simulations=100, num_particles=500)
+        >>> policy = VOPPPlanner(env.model, num_iterations=3, num_simulations=100, num_particles=500,
+        ...                      expansion="paper")
         >>> td = env.rollout(3, policy=policy)
-        >>> td["action"].shape, td["root_value"].shape
-        (torch.Size([2, 3]), torch.Size([2, 3]))
+        >>> td["action"].shape, td["root_value"].shape, policy.config.expansion
+        (torch.Size([2, 3]), torch.Size([2, 3]), 'paper')
     """
 
     def __init__(
         self,
         model: POMDPModel,
         *,
-        eta: float | None = None,
-        num_simulations: int | None = None,
-        num_particles: int | None = None,
-        time_budget: float | None = None,
-        num_iterations: int | None = None,
-        max_depth: int | None = None,
-        depth_alpha: float | None = None,
-        depth_beta: float | None = None,
         config: VOPPConfig | None = None,
         device=None,
         seed: int | None = 0,
         generator: torch.Generator | None = None,
         **kwargs,
     ) -> None:
+        fields = {field.name for field in dataclasses.fields(VOPPConfig)}
+        overrides = {key: kwargs.pop(key) for key in list(kwargs) if key in fields}
         config = config if config is not None else default_config(model, device)
-        config = config.replace(
-            eta=eta, num_simulations=num_simulations, num_particles=num_particles, time_budget=time_budget,
-            num_iterations=num_iterations, max_depth=max_depth, depth_alpha=depth_alpha, depth_beta=depth_beta,
-        )
+        config = config.replace(**overrides)
         super().__init__(model, config.num_particles, seed=seed, device=device,
                          diagnostic_keys=DIAGNOSTIC_KEYS, **kwargs)
         if generator is not None:

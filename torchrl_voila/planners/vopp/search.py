@@ -43,7 +43,7 @@ from torchrl_voila.planners.vopp.tree import (
 )
 from torchrl_voila.planners.vopp.widening import resample_within_children, widen_children
 
-__all__ = ["SearchRecord", "sample_actions", "simulate", "take_rows"]
+__all__ = ["SearchRecord", "allocate_root_actions", "root_policy", "sample_actions", "simulate", "take_rows"]
 
 
 @dataclass
@@ -128,6 +128,70 @@ def sample_actions(
     return action, edge
 
 
+def root_policy(tree: VOPPTree, eta: float) -> torch.Tensor:
+    """The roots' policies ``softmax(eta Psi(root, :))`` (eq. 5) as a dense ``[B, |A|]`` table.
+
+    Only the roots are ever laid out densely (``B x |A|`` is small even for MARS(50, 50)).
+    """
+    num_roots, num_actions = tree.num_roots, tree.num_actions
+    roots = torch.arange(num_roots, device=tree.node_value.device)
+    _, _, owner, edges = edge_segments(tree, roots)
+    preference = tree.node_default_preference[:num_roots].unsqueeze(1).repeat(1, num_actions)
+    preference[owner, tree.edge_action.index_select(0, edges)] = tree.edge_preference.index_select(0, edges)
+    return torch.softmax(eta * preference, dim=1)
+
+
+def allocate_root_actions(
+    policy: torch.Tensor, num_sims: int, uniform_share: float, generator: torch.Generator
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Root actions of one iteration with common particles (common random numbers).
+
+    ``num_sims`` simulations per root are shared out over the actions in proportion to
+    ``(1 - uniform_share) * policy + uniform_share / |A|`` by systematic sampling (one uniform
+    draw per root, so the counts differ from their expectation by less than one), and the
+    ``j``-th simulation of *every* action starts from the root's ``j``-th particle of the
+    iteration's block. Two actions are then compared on the same particles: the spread of
+    the belief (Navigation's maps, MARS's rocks) cancels out of their difference.
+
+    Returns ``(action, block)``: per simulation (root-major, ``[B * num_sims]``) its action and
+    its position in the root's particle block (``< num_sims``).
+
+    Examples:
+        >>> g = torch.Generator().manual_seed(0)
+        >>> action, block = allocate_root_actions(torch.tensor([[0.5, 0.25, 0.25]]), 8, 0.0, g)
+        >>> torch.bincount(action, minlength=3).tolist(), block[action == 1].tolist()
+        ([4, 2, 2], [0, 1])
+    """
+    num_roots, num_actions = policy.shape
+    device = policy.device
+    mixed = policy.double() * (1.0 - uniform_share) + uniform_share / num_actions
+    cumulative = torch.cumsum(mixed / mixed.sum(1, keepdim=True), 1) * num_sims
+    offset = torch.rand(num_roots, 1, dtype=cumulative.dtype, device=device, generator=generator)
+    edges = torch.floor(cumulative + offset).long().clamp_(max=num_sims)
+    edges[:, -1] = num_sims  # guard round-off: every root gets exactly num_sims
+    counts = torch.diff(edges, dim=1, prepend=torch.floor(offset).long().expand(num_roots, 1))
+    counts = counts.clamp_(min=0)
+    counts[:, -1] += num_sims - counts.sum(1)
+    flat_counts = counts.reshape(-1)
+    action = torch.arange(num_actions, device=device).repeat(num_roots)
+    action = torch.repeat_interleave(action, flat_counts, output_size=num_roots * num_sims)
+    start = torch.cumsum(flat_counts, 0) - flat_counts
+    group = torch.repeat_interleave(torch.arange(flat_counts.numel(), device=device), flat_counts,
+                                    output_size=num_roots * num_sims)
+    block = torch.arange(num_roots * num_sims, device=device) - start.index_select(0, group)
+    return action, block
+
+
+def _root_edges(tree: VOPPTree, sim_root: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    """The edge ``(root, action)`` per simulation, -1 where it does not exist yet."""
+    num_roots, num_actions = tree.num_roots, tree.num_actions
+    roots = torch.arange(num_roots, device=sim_root.device)
+    _, _, owner, edges = edge_segments(tree, roots)
+    table = torch.full((num_roots * num_actions,), -1, dtype=torch.long, device=sim_root.device)
+    table.index_copy_(0, owner * num_actions + tree.edge_action.index_select(0, edges), edges)
+    return table.index_select(0, sim_root * num_actions + action)
+
+
 def take_rows(td: TensorDictBase, index: torch.Tensor) -> TensorDictBase:
     """Rows ``index`` of a (nested) TensorDict; ``index_select`` per leaf is much faster on CPU
     than TensorDict's advanced indexing."""
@@ -185,6 +249,7 @@ def simulate(
     widening_alpha: float = 0.5,
     deadline: float | None = None,
     synchronize=None,
+    root_actions: torch.Tensor | None = None,
 ) -> SearchRecord:
     """Run one iteration's simulations from the roots to ``depth`` (or to termination).
 
@@ -193,7 +258,8 @@ def simulate(
     creates (evaluated by its leaf value, as in MCTS); without it, it goes on to ``depth``,
     creating a node at every level (the official VOPP). A tree with ``widening`` assigns
     children by progressive widening (:mod:`~torchrl_voila.planners.vopp.widening`).
-    Returns the :class:`SearchRecord` the backup needs.
+    ``root_actions`` (one per simulation) replaces the first level's sampled actions
+    (:func:`allocate_root_actions`). Returns the :class:`SearchRecord` the backup needs.
     """
     device = sim_root.device
     num_roots, num_actions = tree.num_roots, tree.num_actions
@@ -215,7 +281,10 @@ def simulate(
                 break
         num_sims = group.numel()
         sim_node = nodes.index_select(0, group)
-        action, edge = sample_actions(tree, nodes, group, eta, generator)
+        if level == 0 and root_actions is not None:
+            action, edge = root_actions, _root_edges(tree, sim_node, root_actions)
+        else:
+            action, edge = sample_actions(tree, nodes, group, eta, generator)
 
         # New edges for the actions sampled outside the nodes' blocks.
         new = (edge < 0).nonzero().squeeze(1)
