@@ -20,6 +20,7 @@ _REGISTRY: dict[str, str] = {
     "mars": "torchrl_voila.envs.problems.mars:MARS",
     "floor_positioning": "torchrl_voila.envs.problems.floor_positioning:FloorPositioning",
     "legged_navigation": "torchrl_voila.envs.mujoco.legged_navigation:LeggedNavigation",
+    "target_finding": "torchrl_voila.envs.mujoco.target_finding:TargetFinding",
 }
 
 

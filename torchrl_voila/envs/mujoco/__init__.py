@@ -6,6 +6,7 @@ Batched POMDP models over MuJoCo physics (paper Sec. IV-A), registered as
 """
 from torchrl_voila.envs.mujoco.commands import COMMAND_NAMES, CommandSet
 from torchrl_voila.envs.mujoco.legged_navigation import LeggedNavigation
+from torchrl_voila.envs.mujoco.target_finding import TargetFinding
 from torchrl_voila.envs.mujoco.top_view import render_top_view
 
-__all__ = ["COMMAND_NAMES", "CommandSet", "LeggedNavigation", "render_top_view"]
+__all__ = ["COMMAND_NAMES", "CommandSet", "LeggedNavigation", "TargetFinding", "render_top_view"]

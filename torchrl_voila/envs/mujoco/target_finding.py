@@ -1,0 +1,275 @@
+"""TargetFinding (VOiLA paper Sec. IV-A): find a target hidden behind one of two boxes, by lidar.
+
+A robot in a 4.9 x 3.6 m room (``x`` in ``[0, 4.9]``, ``y`` in ``[0, 3.6]``) with two fixed
+obstacles and two movable boxes must reach a target (the paper's jerry can) hidden behind
+one of the boxes. It senses only a ring of 36 lidar ranges.
+
+Chosen values (defaults; see :class:`TargetFinding`'s arguments):
+
+* Robot: footprint radius 0.25 m (a Go2-sized body), lidar 0.25 m above the ground,
+  ``robot="base"`` or ``"quadruped"`` (:mod:`~torchrl_voila.envs.mujoco.robots`).
+* Commands: forward 0.5 m/s, slow forward 0.25 m/s, turns in place at 1.0 rad/s, arcs at
+  0.35 m/s and 0.6 rad/s, ``decision_time = 0.5`` s; actuation noise ``N(0, 0.03^2)`` m/s
+  forward, ``N(0, 0.02^2)`` lateral, ``N(0, 0.05^2)`` rad/s yaw rate per decision.
+* Obstacles (fixed, known): :data:`OBSTACLES`. Boxes (0.5 x 0.6 x 0.5 m): box 0 centred
+  uniformly in ``[3.3, 3.7] x [0.8, 1.2]``, box 1 in ``[3.3, 3.7] x [2.4, 2.8]``.
+* Target: a cylinder (radius 0.1 m, 0.35 m high) 0.5 m behind (``+x`` of) the centre of one
+  box, the box drawn uniformly; it blocks rays but not the robot.
+* Start: ``x ~ U[0.4, 1.2]``, ``y ~ U[0.5, 3.1]``, heading ``~ U[-pi/4, pi/4]``, at rest.
+* Rewards: ``+100`` when the robot's centre comes within ``reach_radius = 0.45`` m of the
+  target's, ``-500`` on a collision (the footprint within 2 cm of a wall, an obstacle or a
+  box), ``-1`` per step; both terminal (reaching wins). Discount 0.99,
+  ``max_episode_steps = 100``.
+* State: the robot's leaves, ``box_positions`` ``float32[2, 2]`` and ``target_position``
+  ``float32[2]``.
+* Observation ``float32[36]``: ranges (m) of horizontal rays every 10 degrees,
+  counter-clockwise from the heading, from MuJoCo's ray caster, each plus
+  ``N(0, range_noise^2)`` (``range_noise = 0.03``), clipped to ``[0, max_range = 6.5]``.
+* Likelihood: independent Gaussians of ``likelihood_std`` (default: ``range_noise``, the
+  exact noise model but for the clipping) around each particle's noise-free ranges.
+"""
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from torchrl.data import Bounded, Unbounded
+
+from torchrl_voila.envs.mujoco.commands import CommandSet
+from torchrl_voila.envs.mujoco.geometry import disc_hits_rectangles
+from torchrl_voila.envs.mujoco.problem import RobotProblem
+from torchrl_voila.envs.mujoco.scene import Box, box_rectangles, build_scene
+from torchrl_voila.envs.mujoco.sensors import Lidar
+from torchrl_voila.envs.validation import POMDPInputError
+
+__all__ = ["TargetFinding", "ROOM", "OBSTACLES", "BOX_REGIONS", "TARGET_OFFSET"]
+
+ROOM = (4.9, 3.6)
+OBSTACLES = (
+    Box("obstacle_0", (2.0, 0.45), (0.3, 0.2), 0.6, (0.3, 0.45, 0.7, 1)),
+    Box("obstacle_1", (1.9, 3.1), (0.2, 0.3), 0.6, (0.3, 0.45, 0.7, 1)),
+)
+_OUTER = (
+    Box("outer_south", (ROOM[0] / 2, -0.05), (ROOM[0] / 2 + 0.1, 0.05), 0.8, (0.6, 0.6, 0.62, 1)),
+    Box("outer_north", (ROOM[0] / 2, ROOM[1] + 0.05), (ROOM[0] / 2 + 0.1, 0.05), 0.8, (0.6, 0.6, 0.62, 1)),
+    Box("outer_west", (-0.05, ROOM[1] / 2), (0.05, ROOM[1] / 2), 0.8, (0.55, 0.55, 0.58, 1)),
+    Box("outer_east", (ROOM[0] + 0.05, ROOM[1] / 2), (0.05, ROOM[1] / 2), 0.8, (0.55, 0.55, 0.58, 1)),
+)
+BOX_HALF = (0.25, 0.3)
+BOX_HEIGHT = 0.5
+#: ``(x_low, x_high, y_low, y_high)`` of each box's centre.
+BOX_REGIONS = ((3.3, 3.7, 0.8, 1.2), (3.3, 3.7, 2.4, 2.8))
+TARGET_OFFSET = 0.5
+TARGET_RADIUS, TARGET_HEIGHT = 0.1, 0.35
+START_REGION = (0.4, 1.2, 0.5, 3.1)
+GOAL_REWARD, COLLISION_REWARD, STEP_REWARD = 100.0, -500.0, -1.0
+COLLISION_MARGIN = 0.02
+
+
+class TargetFinding(RobotProblem):
+    """The TargetFinding problem (see the module docstring).
+
+    Args:
+        robot: ``"base"`` (default) or ``"quadruped"``.
+        start_region: ``(x_low, x_high, y_low, y_high)`` of the uniform start position.
+        initial_yaw_range: the start heading's uniform range (rad).
+        range_noise: standard deviation of the lidar's range noise (m).
+        likelihood_std: the filter's likelihood width (m); default ``range_noise``.
+        num_rays, max_range: the lidar.
+        reach_radius: how close to the target counts as reaching it (m).
+        forward_speed, turn_rate, decision_time, actuation_noise: the commands.
+        discount, max_episode_steps, num_threads: as usual.
+
+    Examples:
+        >>> model = TargetFinding(seed=0)
+        >>> belief = model.initial_belief(2)
+        >>> belief["state", "box_positions"].shape, belief["state", "target_position"].shape
+        (torch.Size([2, 2, 2]), torch.Size([2, 2]))
+        >>> out = model.step(belief.set("action", torch.zeros(2, dtype=torch.long)))
+        >>> out["next", "observation"].shape
+        torch.Size([2, 36])
+    """
+
+    world_bounds = (0.0, ROOM[0], 0.0, ROOM[1])
+    #: The last rectangles of :meth:`scene_rectangles` that differ between states (the boxes).
+    num_movable_rectangles = 2
+    #: Random-policy data start anywhere free in the room, facing anywhere.
+    exploration_kwargs = {"start_region": (0.3, 4.6, 0.3, 3.3), "initial_yaw_range": (-math.pi, math.pi)}
+
+    def __init__(
+        self,
+        robot: str = "base",
+        *,
+        start_region: Sequence[float] = START_REGION,
+        initial_yaw_range: Sequence[float] = (-math.pi / 4, math.pi / 4),
+        range_noise: float = 0.03,
+        likelihood_std: float | None = None,
+        num_rays: int = 36,
+        max_range: float = 6.5,
+        reach_radius: float = 0.45,
+        forward_speed: float = 0.5,
+        turn_rate: float = 1.0,
+        decision_time: float = 0.5,
+        actuation_noise: Sequence[float] = (0.03, 0.02, 0.05),
+        discount: float = 0.99,
+        max_episode_steps: int = 100,
+        num_threads: int | None = None,
+        device="cpu",
+        seed: int | None = 0,
+    ) -> None:
+        start_region = tuple(float(v) for v in start_region)
+        if len(start_region) != 4 or not (
+            0.0 <= start_region[0] <= start_region[1] <= ROOM[0] and 0.0 <= start_region[2] <= start_region[3] <= ROOM[1]
+        ):
+            raise ValueError(f"start_region must be (x_low, x_high, y_low, y_high) inside the room {ROOM}, got {start_region}")
+        yaw_range = tuple(float(v) for v in initial_yaw_range)
+        if len(yaw_range) != 2 or not yaw_range[0] <= yaw_range[1]:
+            raise ValueError(f"initial_yaw_range must be (low, high) with low <= high, got {initial_yaw_range}")
+        likelihood_std = range_noise if likelihood_std is None else likelihood_std
+        for name, value in (("range_noise", range_noise), ("likelihood_std", likelihood_std),
+                            ("max_range", max_range), ("reach_radius", reach_radius)):
+            if not value > 0:
+                raise ValueError(f"{name} must be positive, got {value}")
+        if int(num_rays) < 1:
+            raise ValueError(f"num_rays must be >= 1, got {num_rays}")
+        self.start_region = start_region
+        self.initial_yaw_range = yaw_range
+        self.range_noise = float(range_noise)
+        self.likelihood_std = float(likelihood_std)
+        self.reach_radius = float(reach_radius)
+        super().__init__(
+            robot=robot,
+            robot_kwargs={"radius": 0.25, "camera_height": 0.4, "sensor_height": 0.25},
+            commands=CommandSet(forward_speed, turn_rate, decision_time),
+            actuation_noise=tuple(actuation_noise),
+            discount=discount,
+            max_episode_steps=max_episode_steps,
+            num_threads=num_threads,
+            device=device,
+            seed=seed,
+        )
+        dev = self.device
+        self.lidar = Lidar(self.robot.lidar_site, num_rays=num_rays, max_range=max_range)
+        self.observation_spec = Bounded(0.0, float(max_range), shape=(int(num_rays),), dtype=torch.float32, device=dev)
+        self.static_rectangles = box_rectangles(OBSTACLES + _OUTER, device=dev)
+        self.box_half = torch.tensor(BOX_HALF, device=dev)
+        self.box_regions = torch.tensor(BOX_REGIONS, device=dev)
+        names = ("box_0", "box_1", "target")
+        self._mocap_ids = [int(self.mj_model.body(name).mocapid[0]) for name in names]
+
+    # ------------------------------------------------------------------ scene
+    def _build_scene(self):
+        boxes = tuple(
+            Box(f"box_{i}", (0.5 * (r[0] + r[1]), 0.5 * (r[2] + r[3])), BOX_HALF, BOX_HEIGHT, (0.72, 0.55, 0.35, 1))
+            for i, r in enumerate(BOX_REGIONS)
+        )
+        target = (
+            f'<body name="target" mocap="true" pos="4.0 1.0 {TARGET_HEIGHT / 2}">'
+            f'<geom name="target" type="cylinder" size="{TARGET_RADIUS} {TARGET_HEIGHT / 2}" rgba=".85 .15 .1 1" '
+            f'contype="0" conaffinity="0"/></body>'
+        )
+        return build_scene(
+            floor_centre=(ROOM[0] / 2, ROOM[1] / 2),
+            floor_half=(ROOM[0] / 2 + 0.1, ROOM[1] / 2 + 0.1),
+            static_boxes=OBSTACLES + _OUTER,
+            mocap_boxes=boxes,
+            extra_worldbody=target,
+            checker_size=0.5,
+        )
+
+    def _task_state_specs(self):
+        f32 = torch.float32
+        return {
+            "box_positions": Unbounded(shape=(2, 2), dtype=f32, device=self.device),
+            "target_position": Unbounded(shape=(2,), dtype=f32, device=self.device),
+        }
+
+    def _mocap_positions(self, state):
+        boxes = state["box_positions"].cpu().double().numpy()
+        target = state["target_position"].cpu().double().numpy()
+        mocap = np.zeros((boxes.shape[0], self.mj_model.nmocap, 3))
+        for index, mocap_id in enumerate(self._mocap_ids[:2]):
+            mocap[:, mocap_id, :2] = boxes[:, index]
+            mocap[:, mocap_id, 2] = 0.5 * BOX_HEIGHT
+        mocap[:, self._mocap_ids[2], :2] = target
+        mocap[:, self._mocap_ids[2], 2] = 0.5 * TARGET_HEIGHT
+        return mocap
+
+    def scene_rectangles(self, state) -> torch.Tensor:
+        """``float32[N, R, 4]`` every rectangle the robot must not touch in each state."""
+        boxes = state["box_positions"]
+        n = boxes.shape[0]
+        movable = torch.cat([boxes, self.box_half.expand(n, 2, 2)], dim=-1)
+        return torch.cat([self.static_rectangles.expand(n, -1, -1), movable], dim=1)
+
+    def goal_circles(self, state) -> torch.Tensor:
+        """``float32[N, 1, 3]``: the target and its reach radius."""
+        target = state["target_position"]
+        radius = torch.full((target.shape[0], 1, 1), self.reach_radius, device=target.device)
+        return torch.cat([target.unsqueeze(1), radius], dim=-1)
+
+    # ------------------------------------------------------------------ model hooks
+    def _check_task_values(self, state):
+        for key in ("box_positions", "target_position"):
+            if not torch.isfinite(state[key]).all():
+                raise POMDPInputError(f"{self.name}: state {key!r} contains NaN or infinite values")
+
+    def _initial_belief(self, n, task, generator):
+        dev = self.device
+        regions = self.box_regions
+        low, high = regions[:, [0, 2]], regions[:, [1, 3]]
+        boxes = low + (high - low) * torch.rand(n, 2, 2, generator=generator, device=dev)
+        hidden_behind = torch.randint(2, (n,), generator=generator, device=dev)
+        target = boxes[torch.arange(n, device=dev), hidden_behind] + torch.tensor([TARGET_OFFSET, 0.0], device=dev)
+        x_lo, x_hi, y_lo, y_hi = self.start_region
+        xy = torch.empty(n, 2, device=dev)
+        todo = torch.ones(n, dtype=torch.bool, device=dev)
+        movable = torch.cat([boxes, self.box_half.expand(n, 2, 2)], dim=-1)
+        rectangles = torch.cat([self.static_rectangles.expand(n, -1, -1), movable], dim=1)
+        # Redraw starts that touch something or the target (only a wide start region has any);
+        # a fixed number of rounds keeps the stream deterministic.
+        for _ in range(64):
+            fresh = torch.stack([self._uniform(n, x_lo, x_hi, generator, dev), self._uniform(n, y_lo, y_hi, generator, dev)], -1)
+            xy = torch.where(todo.unsqueeze(-1), fresh, xy)
+            near_target = (xy - target).norm(dim=-1) <= self.reach_radius + 0.1
+            todo = disc_hits_rectangles(xy, self.robot.radius, rectangles, margin=0.05) | near_target
+            if not todo.any():
+                break
+        if todo.any():
+            raise RuntimeError(f"{self.name}: start_region {self.start_region} has no free place for the robot")
+        yaw = self._uniform(n, *self.initial_yaw_range, generator, dev)
+        state = self.robot.initial_state(xy, yaw)
+        state["box_positions"] = boxes
+        state["target_position"] = target
+        return TensorDict(state, batch_size=[n], device=dev)
+
+    def lidar_ranges(self, state) -> torch.Tensor:
+        """Noise-free ranges ``float32[N, num_rays]`` of a flat batch of states."""
+        qpos, _, mocap = self.physics(state)
+        return self.lidar.ranges(self.simulator, qpos, mocap).to(self.device)
+
+    def _observe(self, state, qpos, mocap, generator):
+        ranges = self.lidar.ranges(self.simulator, qpos, mocap).to(self.device)
+        noise = torch.randn(ranges.shape, generator=generator, device=self.device) * self.range_noise
+        return (ranges + noise).clamp(0.0, self.lidar.max_range)
+
+    def _observation_log_prob(self, next_state, action, observation):
+        z = (observation - self.lidar_ranges(next_state)) / self.likelihood_std
+        return (-0.5 * z.square() - math.log(self.likelihood_std) - 0.5 * math.log(2 * math.pi)).sum(-1)
+
+    def _reached(self, state):
+        return (state["position"][:, :2] - state["target_position"]).norm(dim=-1) <= self.reach_radius
+
+    def reward_and_termination(self, state, action, next_state):
+        """``+100`` on reaching the target, ``-500`` on touching anything, ``-1`` otherwise."""
+        reached = self._reached(next_state)
+        xy = next_state["position"][:, :2]
+        collided = disc_hits_rectangles(xy, self.robot.radius, self.scene_rectangles(next_state), COLLISION_MARGIN)
+        reward = torch.where(reached, GOAL_REWARD, torch.where(collided, COLLISION_REWARD, STEP_REWARD))
+        return reward.float(), reached | collided
+
+    def _is_success(self, state):
+        return self._reached(state)
