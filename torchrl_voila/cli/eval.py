@@ -50,6 +50,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default=None, help="cpu (default) or cuda")
     parser.add_argument("--out", default=None, help="results JSON (default RUN/eval_<problem>_<budget>s.json), "
                         "rewritten after every episode so an interrupted run keeps what it played")
+    parser.add_argument("--force", action="store_true",
+                        help="overwrite an existing --out file, or with --resume drop its episodes outside "
+                             "--seed/--episodes (default: refuse, so no results are lost)")
     parser.add_argument("--resume", action="store_true",
                         help="keep the episodes already in --out (from an interrupted run of the same settings) "
                              "and play only the missing ones")
@@ -113,6 +116,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else (model_path.parent / f"eval_{problem}_{args.budget:g}s.json")
     settings = {
         "model": str(model_path),
+        "model_checksum": saved.checksum,  # a retrained model at the same path is another experiment
         "problem": problem,
         "problem_kwargs": problem_kwargs,
         "planner": "vopp",
@@ -120,8 +124,12 @@ def run(args: argparse.Namespace) -> int:
         **{name: getattr(saved, name) for name in INFERENCE_OPTIONS},  # the values the model used
         "seed": args.seed,
     }
+    if not args.resume and not args.force and _holds_episodes(out):
+        print(f"voila eval: {out} already holds results; pass --resume to continue them, --force to overwrite "
+              "them, or another --out", file=sys.stderr)
+        return 2
     try:
-        completed = _resumed_episodes(out, settings, args.seed, args.episodes) if args.resume else []
+        completed = _resumed_episodes(out, settings, args.seed, args.episodes, args.force) if args.resume else []
     except ValueError as err:
         print(f"voila eval: cannot resume: {err}", file=sys.stderr)
         return 2
@@ -157,11 +165,23 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _resumed_episodes(out: Path, settings: dict, seed: int, episodes: int) -> list:
+def _holds_episodes(out: Path) -> bool:
+    """Whether ``out`` exists as anything but an empty results file (which nothing is lost by replacing)."""
+    if not out.exists():
+        return False
+    try:
+        return bool(json.loads(out.read_text()).get("episodes"))
+    except (OSError, ValueError, AttributeError):
+        return True  # not ours, or unreadable: never overwrite it silently
+
+
+def _resumed_episodes(out: Path, settings: dict, seed: int, episodes: int, force: bool = False) -> list:
     """The episodes of an earlier run's ``out`` file that this run can keep (none if no file).
 
     Raises ValueError when the file was written with other settings (its episodes would mix
-    two experiments) or cannot be read.
+    two experiments, e.g. another model at the same path: ``model_checksum``), cannot be
+    read, or holds episodes outside ``seed .. seed + episodes - 1`` that rewriting it would
+    drop (unless ``force``).
     """
     from torchrl_voila.trainers.evaluation import EpisodeResult
 
@@ -178,6 +198,11 @@ def _resumed_episodes(out: Path, settings: dict, seed: int, episodes: int) -> li
         raise ValueError(f"{out} was written with other settings ({', '.join(different)} differ); "
                          "pass another --out or drop --resume")
     wanted = range(seed, seed + episodes)
+    dropped = sorted(r.seed for r in records if r.seed not in wanted)
+    if dropped and not force:
+        raise ValueError(f"{out} holds {len(dropped)} episode(s) outside seeds {seed}..{seed + episodes - 1} "
+                         f"(seeds {dropped[:5]}{'...' if len(dropped) > 5 else ''}) that rewriting it would drop; "
+                         "raise --episodes to keep them, or pass --force to drop them")
     return [r for r in records if r.seed in wanted]
 
 
