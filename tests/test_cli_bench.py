@@ -69,5 +69,8 @@ def test_bad_input_fails_before_running(tmp_path, capsys, argv, message):
         full += ["--planner", "random"]
     status = main(full)
     assert status == 2
-    assert message in capsys.readouterr().out
+    captured = capsys.readouterr()
+    (line,) = captured.err.splitlines()  # one line, on stderr
+    assert line.startswith("voila bench: ") and message in line
+    assert captured.out == ""
     assert not out.exists()

@@ -5,6 +5,7 @@ import re
 import pytest
 
 from torchrl_voila.cli import demo
+from torchrl_voila.cli.main import main
 
 
 def _args(*argv):
@@ -35,11 +36,16 @@ def test_demo_is_reproducible_and_reports_each_episode(capsys):
         (("--episodes", "0"), "--episodes"),
         (("--num-iterations", "0"), "--num-iterations"),
         (("--planner", "random", "--num-iterations", "2"), "--budget"),
+        (("--budget", "inf"), "--budget must be positive seconds per step, at most MAX_TIME_BUDGET = 60"),
+        (("--budget", "1e9"), "--budget must be positive seconds per step"),
     ],
 )
-def test_demo_bad_arguments_are_named(argv, message):
-    with pytest.raises(SystemExit, match=message):
+def test_demo_bad_arguments_are_named(argv, message, capsys):
+    with pytest.raises(ValueError, match=message):
         demo.run(_args(*argv))
+    assert main(["demo", *argv]) == 2  # through `voila`: one line on stderr
+    (line,) = capsys.readouterr().err.splitlines()
+    assert line.startswith("voila demo: ") and message in line
 
 
 def test_budget_and_iterations_are_exclusive():

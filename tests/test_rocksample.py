@@ -63,7 +63,7 @@ def test_random_layout_is_fixed_by_the_seed():
 
 
 def test_bad_sizes_are_rejected():
-    with pytest.raises(ValueError, match="k must lie"):
+    with pytest.raises(ValueError, match=r"k must be an integer in \[1, 4\]"):
         RockSample(2, 5)
     with pytest.raises(ValueError, match="n must be"):
         RockSample(0, 1)

@@ -9,3 +9,9 @@ if _sys.platform.startswith("linux"):
     _os.environ.setdefault("MUJOCO_GL", "egl")
 
 __version__ = "0.1.0"
+
+# gymnasium.make("torchrl_voila/Navigation-v0") after `import torchrl_voila` (gymnasium 1.x
+# loads no plugin entry points); registering imports gymnasium only, not torch.
+from torchrl_voila._gymnasium import register_gymnasium_envs as _register_gymnasium_envs
+
+_register_gymnasium_envs()

@@ -22,40 +22,57 @@ Example (the paper's full Navigation row; the defaults finish in minutes on a la
 from __future__ import annotations
 
 import argparse
-import ast
 import os
 import time
 from pathlib import Path
 
+from torchrl_voila.cli.args import parse_key_values
 from torchrl_voila.data.atomic import atomic_write, atomic_write_json
 
 __all__ = ["configure", "run", "parse_key_values"]
 
 SUCCESS_HEADLINE_PROBLEMS = ("floor_positioning",)
+#: The floor of every table: each other planner's paired difference to it is reported.
+BASELINE_PLANNER = "greedy"
 
 
-def parse_key_values(items: list[str] | None, *, flag: str = "--problem-kwargs") -> dict:
-    """Parse ``["n=20", "name=x", "rate=0.1"]`` into a dict (values via ``ast.literal_eval``).
+def paired_tables(cells: list[dict], *, baseline: str = BASELINE_PLANNER) -> str:
+    """A markdown table of every planner's paired return difference to ``baseline`` per budget
+    (mean ± 95 % CI over the seeds both ran); empty when ``baseline`` did not run.
 
     Examples:
-        >>> parse_key_values(["n=20", "rate=0.5", "rollout=heuristic", "flag=True"])
-        {'n': 20, 'rate': 0.5, 'rollout': 'heuristic', 'flag': True}
-        >>> parse_key_values(["n"])
-        Traceback (most recent call last):
-        ...
-        ValueError: --problem-kwargs expects KEY=VALUE items, got 'n'
+        >>> episode = lambda seed, ret: {"seed": seed, "discounted_return": ret, "undiscounted_return": 0.0,
+        ...     "num_steps": 1, "terminated": True, "success": True, "planning_time": 0.1, "wall_time": 1.0}
+        >>> cells = [{"planner": "greedy", "budget": 0.1, "episodes": [episode(0, 1.0), episode(1, 2.0)]},
+        ...          {"planner": "vopp", "budget": 0.1, "episodes": [episode(0, 2.0), episode(1, 3.5)]}]
+        >>> print(paired_tables(cells))
+        <BLANKLINE>
+        paired return difference to greedy (same seeds, mean ± 95 % CI)
+        <BLANKLINE>
+        | Planner | 0.1 s |
+        |---|---|
+        | vopp - greedy | 1.25 ± 0.49 (2 pairs) |
+        <BLANKLINE>
     """
-    out = {}
-    for item in items or []:
-        key, sep, text = item.partition("=")
-        if not sep or not key:
-            raise ValueError(f"{flag} expects KEY=VALUE items, got {item!r}")
-        try:
-            value = ast.literal_eval(text)
-        except (ValueError, SyntaxError):
-            value = text  # a bare word: keep it as a string
-        out[key] = value
-    return out
+    from torchrl_voila.trainers.evaluation import EpisodeResult, paired_difference
+
+    floor = {cell["budget"]: cell for cell in cells if cell["planner"] == baseline}
+    others = [cell for cell in cells if cell["planner"] != baseline and cell["budget"] in floor]
+    if not others:
+        return ""
+    budgets = sorted({cell["budget"] for cell in others})
+    rows: dict[str, dict[float, str]] = {}
+    for cell in others:
+        difference = paired_difference([EpisodeResult.from_dict(e) for e in cell["episodes"]],
+                                       [EpisodeResult.from_dict(e) for e in floor[cell["budget"]]["episodes"]])
+        rows.setdefault(cell["planner"], {})[cell["budget"]] = (
+            f"{difference['mean']:.2f} ± {difference['ci95']:.2f} ({difference['pairs']} pairs)")
+    lines = [f"\npaired return difference to {baseline} (same seeds, mean ± 95 % CI)\n",
+             "| " + " | ".join(["Planner"] + [f"{b:g} s" for b in budgets]) + " |",
+             "|" + "---|" * (len(budgets) + 1)]
+    for name, by_budget in rows.items():
+        lines.append("| " + " | ".join([f"{name} - {baseline}"] + [by_budget.get(b, "-") for b in budgets]) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def split_planner_kwargs(items: list[str] | None, planners: list[str]) -> dict[str, dict]:
@@ -106,38 +123,28 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")
 
 
-def _fail(message: str) -> int:
-    print(f"voila bench: {message}")
-    return 2
-
-
 def run(args: argparse.Namespace) -> int:
-    from torchrl_voila.envs import make_model
-    from torchrl_voila.trainers.evaluation import evaluate, format_table, resolve_planner, planner_uses_budget, summarize
+    from torchrl_voila.cli.args import build_model, build_policy, check_output_folder
+    from torchrl_voila.envs.validation import check_budget
+    from torchrl_voila.trainers.evaluation import evaluate, format_table, planner_uses_budget, summarize
 
-    budgets = [float(b) for b in args.budget]
-    if any(not b > 0 for b in budgets):
-        return _fail(f"--budget values must be positive seconds, got {budgets}")
-    if args.episodes < 1 or args.workers < 1:
-        return _fail("--episodes and --workers must be >= 1")
-    try:
-        problem_kwargs = parse_key_values(args.problem_kwargs)
-        planner_kwargs = split_planner_kwargs(args.planner_kwargs, args.planner)
-    except ValueError as err:
-        return _fail(str(err))
+    # Errors are raised, naming the flag; `voila`'s main prints them as one line on stderr.
+    budgets = [check_budget("", b, "--budget") for b in args.budget]
+    for flag, value in (("--episodes", args.episodes), ("--workers", args.workers)):
+        if value < 1:
+            raise ValueError(f"{flag} must be >= 1, got {value}")
+    problem_kwargs = parse_key_values(args.problem_kwargs)
+    planner_kwargs = split_planner_kwargs(args.planner_kwargs, args.planner)
     # Fail before any episode: an unknown problem/planner or bad kwargs should cost nothing.
-    try:
-        model = make_model(args.problem, **problem_kwargs)
-        for name in args.planner:
-            resolve_planner(name)
-    except (KeyError, ImportError, TypeError, ValueError) as err:
-        return _fail(str(err).strip('"'))
+    model = build_model(args.problem, problem_kwargs, flag="--problem-kwargs")
+    for name in args.planner:
+        build_policy(name, model, {**planner_kwargs[name], "time_budget": budgets[0]}, given=planner_kwargs[name])
 
     metric = args.metric
     if metric == "auto":
         metric = "success" if args.problem.lower().replace("-", "_") in SUCCESS_HEADLINE_PROBLEMS else "return"
     out = Path(args.out) if args.out else Path("results") / f"bench_{args.problem}_{time.strftime('%Y%m%d-%H%M%S')}"
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_output_folder(out)
     report = {
         "config": {
             "problem": args.problem,
@@ -187,7 +194,8 @@ def run(args: argparse.Namespace) -> int:
             print(
                 f"{name} @ {label}: return {summary['mean_return']:.2f} ± {summary['ci95_return']:.2f}, "
                 f"success {100 * summary['success_rate']:.0f} %, {summary['mean_steps']:.1f} steps, "
-                f"{1000 * summary['mean_planning_time']:.1f} ms planning per step",
+                f"{1000 * summary['mean_planning_time']:.1f} ms planning + "
+                f"{1000 * summary['mean_belief_update_time']:.1f} ms belief update per step",
                 flush=True,
             )
             atomic_write_json(out / "results.json", report)
@@ -198,6 +206,7 @@ def run(args: argparse.Namespace) -> int:
         + f"\n\n{model.name}: success rate (± 95 % CI)\n\n"
         + format_table(summaries, metric="success")
         + "\n"
+        + paired_tables(report["cells"], baseline=BASELINE_PLANNER)
     )
     print()
     print(tables)

@@ -7,28 +7,21 @@ Example (the paper's data set size; resumable: rerun with a larger ``--transitio
 from __future__ import annotations
 
 import argparse
-import json
+
+from torchrl_voila.cli.args import parse_key_values
 
 __all__ = ["configure", "run", "parse_problem_args"]
 
 
-def parse_problem_args(items: list[str] | None) -> dict:
-    """``["step_size=0.1", "name=x"]`` -> ``{"step_size": 0.1, "name": "x"}`` (JSON values, else strings).
+def parse_problem_args(items: list[str] | None, flag: str = "--problem-arg") -> dict:
+    """``["step_size=0.1", "name=x"]`` -> ``{"step_size": 0.1, "name": "x"}`` (see
+    :func:`~torchrl_voila.cli.args.parse_key_values`).
 
     Examples:
-        >>> parse_problem_args(["n=20", "noise=0.5", "label=a"])
-        {'n': 20, 'noise': 0.5, 'label': 'a'}
+        >>> parse_problem_args(["n=20", "noise=0.5", "label=a", "discount=nan"])
+        {'n': 20, 'noise': 0.5, 'label': 'a', 'discount': nan}
     """
-    out = {}
-    for item in items or []:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise ValueError(f"--problem-arg must look like KEY=VALUE, got {item!r}")
-        try:
-            out[key] = json.loads(value)
-        except ValueError:
-            out[key] = value
-    return out
+    return parse_key_values(items, flag=flag)
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -51,14 +44,26 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from torchrl_voila.cli.args import build_model, check_output_folder
     from torchrl_voila.data import collect_transitions
 
+    # Fail before any worker starts, naming the flag; `voila`'s main prints one line.
+    problem_kwargs = parse_problem_args(args.problem_arg)
+    collection_kwargs = parse_problem_args(args.collect_arg, "--collect-arg") if args.collect_arg else None
+    build_model(args.problem, problem_kwargs, flag="--problem-arg")
+    if collection_kwargs:
+        build_model(args.problem, {**problem_kwargs, **collection_kwargs}, flag="--collect-arg")
+    for flag, value in (("--transitions", args.transitions), ("--workers", args.workers),
+                        ("--envs-per-worker", args.envs_per_worker), ("--frames-per-batch", args.frames_per_batch)):
+        if value < 1:
+            raise ValueError(f"{flag} must be >= 1, got {value}")
+    check_output_folder(args.out, create=False)
     collect_transitions(
         args.problem,
         args.transitions,
         args.out,
-        problem_kwargs=parse_problem_args(args.problem_arg),
-        collection_kwargs={} if args.task_start else (parse_problem_args(args.collect_arg) if args.collect_arg else None),
+        problem_kwargs=problem_kwargs,
+        collection_kwargs={} if args.task_start else collection_kwargs,
         num_workers=args.workers,
         envs_per_worker=args.envs_per_worker,
         frames_per_batch=args.frames_per_batch,

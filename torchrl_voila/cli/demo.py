@@ -25,31 +25,36 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help=f"search iterations per step (default {DEFAULT_ITERATIONS}: about 0.1 s of search per "
              "Navigation step on one CPU thread, whatever the load; VOPP only)",
     )
-    limit.add_argument("--budget", type=float, default=None, help="plan on the wall clock: seconds per step")
+    limit.add_argument("--budget", type=float, default=None,
+                       help="plan on the wall clock: seconds per step (at most 60, MAX_TIME_BUDGET)")
     parser.add_argument("--episodes", type=int, default=3, help="episodes (default 3)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the first episode")
     parser.add_argument("--device", default="cpu")
 
 
 def run(args: argparse.Namespace) -> int:
-    from torchrl_voila.trainers.evaluation import build_planner, run_episode
+    from torchrl_voila.cli.args import build_policy
     from torchrl_voila.envs import make
+    from torchrl_voila.envs.validation import check_budget
+    from torchrl_voila.trainers.evaluation import run_episode
 
+    # Errors are raised; `voila`'s main prints them as one line on stderr (exit status 2).
     if args.budget is None and args.planner != "vopp" and args.num_iterations is not None:
-        raise SystemExit(f"voila demo: --num-iterations is VOPP's; give {args.planner} a --budget")
+        raise ValueError(f"--num-iterations is VOPP's; give {args.planner} a --budget")
     if args.budget is not None:
-        limit, describe = {"time_budget": args.budget}, f"{args.budget:g} s/step"
+        budget = check_budget("", args.budget, "--budget")
+        limit, describe = {"time_budget": budget}, f"{budget:g} s/step"
     elif args.planner == "vopp":
         iterations = DEFAULT_ITERATIONS if args.num_iterations is None else args.num_iterations
         if iterations < 1:
-            raise SystemExit(f"voila demo: --num-iterations must be >= 1, got {iterations}")
+            raise ValueError(f"--num-iterations must be >= 1, got {iterations}")
         limit, describe = {"num_iterations": iterations}, f"{iterations} iterations/step"
     else:
         limit, describe = {"time_budget": 0.1}, "0.1 s/step"
     if args.episodes < 1:
-        raise SystemExit(f"voila demo: --episodes must be >= 1, got {args.episodes}")
+        raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
     env = make(args.problem, seed=args.seed, device=args.device)
-    policy = build_planner(args.planner, env.model, seed=args.seed, **limit)
+    policy = build_policy(args.planner, env.model, {"seed": args.seed, **limit})
     print(f"{args.problem} with {args.planner} ({describe}):")
     returns, successes = [], 0
     for seed in range(args.seed, args.seed + args.episodes):

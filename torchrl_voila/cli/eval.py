@@ -74,7 +74,9 @@ def load_learned_model(path: str, problem: str, problem_kwargs: dict, device: st
 
 
 def run(args: argparse.Namespace) -> int:
+    from torchrl_voila.cli.args import build_model, check_output_file
     from torchrl_voila.cli.collect import parse_problem_args
+    from torchrl_voila.envs.validation import check_budget
     from torchrl_voila.data.atomic import atomic_write_json
     from torchrl_voila.envs import LearnedPOMDPModel
     from torchrl_voila.envs.learned import INFERENCE_OPTIONS
@@ -107,13 +109,15 @@ def run(args: argparse.Namespace) -> int:
     problem_kwargs = parse_problem_args(args.problem_arg)
     if args.problem is None and not args.problem_arg:
         problem_kwargs = dict(recorded.get("kwargs", {}))
+    build_model(problem, problem_kwargs, flag="--problem-arg")  # a bad argument fails here, named
 
-    planner_kwargs = {"time_budget": args.budget}
+    planner_kwargs = {"time_budget": check_budget("", args.budget, "--budget")}
     if args.num_simulations is not None:
         planner_kwargs["num_simulations"] = args.num_simulations
     if args.num_particles is not None:
         planner_kwargs["num_particles"] = args.num_particles
     out = Path(args.out) if args.out else (model_path.parent / f"eval_{problem}_{args.budget:g}s.json")
+    check_output_file(out, flag="--out")  # before the first episode, not after it
     settings = {
         "model": str(model_path),
         "model_checksum": saved.checksum,  # a retrained model at the same path is another experiment

@@ -68,18 +68,46 @@ def config_from_args(args: argparse.Namespace):
     return dataclasses.replace(config, **overrides)
 
 
+def _checked_config(args: argparse.Namespace):
+    """:func:`config_from_args`, validated, with errors naming the flag rather than the field."""
+    flags = [("--steps", args.steps)] + [(f"--{stage}-steps", getattr(args, f"{stage}_steps"))
+                                         for stage in ("diffusion", "distill", "likelihood")]
+    for flag, value in flags:
+        if value is not None and value < 1:  # 0 steps would train nothing and then report "not trained"
+            raise ValueError(f"{flag} must be >= 1, got {value}")
+    config = config_from_args(args)
+    try:
+        return config.validate()
+    except ValueError as err:
+        field = str(err).split(" ", 1)[0]
+        if field in {f.name for f in dataclasses.fields(config)}:
+            raise ValueError(f"--{field.replace('_', '-')}{str(err)[len(field):]}") from err
+        raise
+
+
 def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
     import torch
 
+    from torchrl_voila.cli.args import check_output_folder
     from torchrl_voila.trainers.training import train_voila
 
+    # Checked before any work; `voila`'s main prints errors as one line on stderr.
+    if not Path(args.data).is_dir():
+        raise FileNotFoundError(f"--data {args.data}: no such folder; write a data set there with "
+                                f"`voila collect --out {args.data}`")
+    if args.threads is not None and args.threads < 1:
+        raise ValueError(f"--threads must be >= 1, got {args.threads}")
+    config = _checked_config(args)
+    check_output_folder(args.out, create=False)
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     summary = train_voila(
         args.data,
         args.out,
         stage=args.stage,
-        config=config_from_args(args),
+        config=config,
         resume=not args.no_resume,
         progress=not args.no_progress,
         logger=args.logger,

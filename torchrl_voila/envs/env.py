@@ -16,6 +16,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from torchrl_voila.envs.model import POMDPModel
+from torchrl_voila.envs.validation import check_device
 
 __all__ = ["POMDPEnv"]
 
@@ -26,7 +27,8 @@ class POMDPEnv(EnvBase):
     Args:
         model: the problem.
         batch_size: ``()`` or ``(B,)``; each row is an independent episode.
-        device: defaults to the model's device.
+        device: defaults to the model's device (a ValueError names a CUDA device this PyTorch
+            build cannot use).
         expose_state: also output the hidden true state under ``"state"`` (off by default:
             a policy must not see it).
         seed: seed of the env's generator (tasks, true states, transitions).
@@ -59,7 +61,7 @@ class POMDPEnv(EnvBase):
         batch_size = torch.Size([batch_size] if isinstance(batch_size, int) else batch_size)
         if len(batch_size) > 1:
             raise ValueError(f"POMDPEnv supports batch_size () or (B,), got {tuple(batch_size)}")
-        device = model.device if device is None else torch.device(device)
+        device = model.device if device is None else check_device(device, "POMDPEnv: device")
         model = model.to(device)
         super().__init__(device=device, batch_size=batch_size)
         self.model = model
@@ -161,6 +163,11 @@ class POMDPEnv(EnvBase):
         return self._output()
 
     def _step(self, tensordict: TensorDictBase) -> TensorDict:
+        if self._state is None:
+            raise RuntimeError(
+                f"POMDPEnv({self.model.name}).step() was called before reset(): call env.reset() first "
+                "(env.rollout and TorchRL's collectors do)"
+            )
         action = tensordict["action"]
         flat = TensorDict(
             {"state": self._flat(self._state), "action": action.reshape(-1)},

@@ -2,7 +2,19 @@
 
 For users of other RL stacks. It wraps a single (``batch_size=()``) :class:`POMDPEnv`, so the
 dynamics are the same code; observations are NumPy arrays (a ``Dict`` space with ``"task"``
-for problems that have episode-level known facts).
+for problems that have episode-level known facts). The ids are registered when
+``torchrl_voila`` is imported, and TorchRL's own ``GymEnv`` wraps each of them:
+
+Examples:
+    >>> import gymnasium
+    >>> import torchrl_voila  # registers the ids
+    >>> env = gymnasium.make("torchrl_voila/Tiger-v0")
+    >>> obs, info = env.reset(seed=0)
+    >>> env.observation_space, env.action_space
+    (Discrete(2), Discrete(3))
+    >>> from torchrl.envs import GymEnv
+    >>> GymEnv("torchrl_voila/Navigation-v0").rollout(3)["observation"].shape
+    torch.Size([3, 8])
 """
 from __future__ import annotations
 
@@ -12,29 +24,18 @@ import torch
 from gymnasium import spaces
 from torchrl.data import Binary, Bounded, Categorical, Composite, MultiCategorical, TensorSpec
 
+from torchrl_voila._gymnasium import GYM_IDS, register_gymnasium_envs
 from torchrl_voila.envs.env import POMDPEnv
 from torchrl_voila.envs.registry import make_model
 
 __all__ = ["POMDPGymEnv", "register_gymnasium_envs", "GYM_IDS"]
-
-#: gymnasium id -> (problem name, constructor kwargs)
-GYM_IDS = {
-    "torchrl_voila/Tiger-v0": ("tiger", {}),
-    "torchrl_voila/RockSample-7-8-v0": ("rocksample", {"n": 7, "k": 8}),
-    "torchrl_voila/RockSample-11-11-v0": ("rocksample", {"n": 11, "k": 11}),
-    "torchrl_voila/Navigation-v0": ("navigation", {}),
-    "torchrl_voila/MARS-20-20-v0": ("mars", {"n": 20, "m": 20}),
-    "torchrl_voila/MARS-50-50-v0": ("mars", {"n": 50, "m": 50}),
-    "torchrl_voila/FloorPositioning-v0": ("floor_positioning", {}),
-}
-
 
 def spec_to_space(spec: TensorSpec) -> spaces.Space:
     """Convert the TorchRL specs used by the problems (no batch dims) to a gymnasium space."""
     if isinstance(spec, Composite):
         return spaces.Dict({key: spec_to_space(value) for key, value in spec.items()})
     if isinstance(spec, Binary):
-        return spaces.MultiBinary(list(spec.shape))
+        return _multi_binary(spec.shape)
     if isinstance(spec, MultiCategorical):
         return spaces.MultiDiscrete(spec.nvec.cpu().numpy())
     if isinstance(spec, Categorical):
@@ -46,13 +47,40 @@ def spec_to_space(spec: TensorSpec) -> spaces.Space:
         return spaces.Box(-np.inf, np.inf, shape=tuple(spec.shape), dtype=np.float32)
     info = torch.iinfo(spec.dtype) if spec.dtype != torch.bool else None
     if info is None:
-        return spaces.MultiBinary(list(spec.shape))
+        return _multi_binary(spec.shape)
     dtype = np.dtype(str(spec.dtype).removeprefix("torch."))
     return spaces.Box(info.min, info.max, shape=tuple(spec.shape), dtype=dtype)
 
 
+def _multi_binary(shape: torch.Size) -> spaces.Space:
+    """A binary spec as a space TorchRL's ``GymEnv`` can read back.
+
+    ``MultiBinary`` with an int for one dim (TorchRL reads ``MultiBinary([8]).n`` as a list and
+    fails); a 0/1 ``int8`` ``Box`` for more (TorchRL cannot convert ``MultiBinary((13, 13))``).
+    """
+    if len(shape) == 1:
+        return spaces.MultiBinary(int(shape[0]))
+    return spaces.Box(0, 1, shape=tuple(int(d) for d in shape), dtype=np.int8)
+
+
+def _to_space(value, space: spaces.Space):
+    """A tensor (or TensorDict) as the NumPy value ``space`` holds (dtype cast, plain ints)."""
+    if isinstance(space, spaces.Dict):
+        return {key: _to_space(value[key], sub) for key, sub in space.spaces.items()}
+    array = value.cpu().numpy()
+    if isinstance(space, spaces.Discrete):
+        return np.int64(array)
+    return array.astype(space.dtype, copy=False)
+
+
 class POMDPGymEnv(gymnasium.Env):
     """A registered problem as a ``gymnasium.Env`` (discrete actions, hidden state).
+
+    Args:
+        problem: a registered problem name.
+        device: where the dynamics run (default the problem's, CPU); observations are NumPy
+            arrays either way. A ValueError names a CUDA device this PyTorch build cannot use.
+        **problem_kwargs: the problem's constructor arguments.
 
     Examples:
         >>> env = POMDPGymEnv("tiger")
@@ -64,7 +92,9 @@ class POMDPGymEnv(gymnasium.Env):
 
     metadata = {"render_modes": []}
 
-    def __init__(self, problem: str, **problem_kwargs) -> None:
+    def __init__(self, problem: str, *, device=None, **problem_kwargs) -> None:
+        if device is not None:
+            problem_kwargs["device"] = device
         self.model = make_model(problem, **problem_kwargs)
         self._env = POMDPEnv(self.model, batch_size=())
         self._has_task = len(self.model.task_spec.keys()) > 0
@@ -75,12 +105,7 @@ class POMDPGymEnv(gymnasium.Env):
         self.observation_space = obs_space
 
     def _obs(self, td):
-        observation = td["observation"].cpu().numpy()
-        if observation.ndim == 0:  # Discrete spaces hold plain integers
-            observation = np.int64(observation)
-        if not self._has_task:
-            return observation
-        return {"observation": observation, "task": {k: v.cpu().numpy() for k, v in td["task"].items()}}
+        return _to_space(td if self._has_task else td["observation"], self.observation_space)
 
     def reset(self, *, seed: int | None = None, options=None):
         super().reset(seed=seed)
@@ -104,11 +129,3 @@ class POMDPGymEnv(gymnasium.Env):
             bool(td["truncated"].item()),
             {},
         )
-
-
-def register_gymnasium_envs() -> list[str]:
-    """Register every problem of :data:`GYM_IDS` with gymnasium (idempotent); returns the ids."""
-    for gym_id, (problem, kwargs) in GYM_IDS.items():
-        if gym_id not in gymnasium.registry:
-            gymnasium.register(id=gym_id, entry_point=POMDPGymEnv, kwargs={"problem": problem, **kwargs})
-    return list(GYM_IDS)

@@ -18,7 +18,8 @@ Conventions (one simulation = one row of the leading batch dimension ``N``):
   :meth:`POMDPModel.initial_belief`. Problems without one return an empty TensorDict.
 * Randomness always comes from a ``torch.Generator``: the one passed in, or the model's own
   (:attr:`POMDPModel.generator`, reseeded with :meth:`POMDPModel.manual_seed`); never torch's
-  global RNG.
+  global RNG. Generators pickle as their state bytes (:mod:`~torchrl_voila.envs.picklable`),
+  so a model crosses process boundaries (spawned collector workers) with its stream intact.
 
 Batch shapes: the public methods accept any batch shape and flatten it for the subclass hooks
 (``_step``, ``_observation_log_prob``, ...) which only ever see a flat ``[N]`` batch.
@@ -33,6 +34,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Categorical, Composite, TensorSpec
 
+from torchrl_voila.envs.picklable import PicklableGenerators
 from torchrl_voila.envs.validation import (
     check_action,
     check_observation,
@@ -42,7 +44,7 @@ from torchrl_voila.envs.validation import (
 __all__ = ["POMDPModel"]
 
 
-class POMDPModel(abc.ABC):
+class POMDPModel(PicklableGenerators, abc.ABC):
     """Base class of batched generative POMDP models.
 
     Subclasses set, in ``__init__``: :attr:`state_spec` (a :class:`~torchrl.data.Composite`),

@@ -10,6 +10,7 @@ from torchrl.envs import InitTracker, TransformedEnv
 
 from torchrl_voila.envs.env import POMDPEnv
 from torchrl_voila.envs.model import POMDPModel
+from torchrl_voila.envs.validation import check_device
 
 __all__ = ["make", "make_model", "problem_class", "register", "registered_problems"]
 
@@ -61,7 +62,11 @@ def make_model(name: str, **kwargs) -> POMDPModel:
         ...
         KeyError: "unknown problem 'nope'; known problems: ..."
     """
-    return problem_class(name)(**kwargs)
+    cls = problem_class(name)
+    if kwargs.get("device") is not None:
+        # before the constructor: torch's own error for a missing CUDA is an AssertionError
+        kwargs["device"] = check_device(kwargs["device"], f"{cls.__name__}: device")
+    return cls(**kwargs)
 
 
 def make(

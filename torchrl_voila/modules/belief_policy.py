@@ -9,20 +9,30 @@ action from the belief. Only light diagnostics (the effective sample size) go in
 tensordict.
 
 Subclasses implement :meth:`act`. VOPP, POMCP and the random planner are all BeliefPolicies.
+
+The belief is keyed on the env's ``"step_count"``: a row that is not an episode start must be
+one step on from the row the policy saw last. A policy handed another env's (or another
+batch's) tensordicts mid-episode raises instead of filtering that env's observations into this
+env's belief. A policy pickles (its generators as state bytes, caches named ``_reuse*`` left
+out), so TorchRL's multi-process collectors can take a planner instance under ``spawn``.
 """
 from __future__ import annotations
+
+import time
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from torchrl_voila.envs.model import POMDPModel
+from torchrl_voila.envs.picklable import PicklableGenerators
+from torchrl_voila.envs.validation import check_model
 from torchrl_voila.modules.particle_filter import ParticleFilter
 
 __all__ = ["BeliefPolicy"]
 
 
-class BeliefPolicy(TensorDictModuleBase):
+class BeliefPolicy(PicklableGenerators, TensorDictModuleBase):
     """Base class of belief-tracking policies.
 
     Args:
@@ -32,6 +42,8 @@ class BeliefPolicy(TensorDictModuleBase):
         seed: seed of the policy's own generator (filter and action randomness).
         device: where the belief lives; defaults to the model's device.
         observation_key, action_key, is_init_key, task_key: tensordict keys.
+        step_count_key: the env's step counter (``POMDPEnv`` writes it), which the belief is
+            keyed on; a tensordict without it is not checked.
 
     Examples:
         >>> import torch
@@ -62,11 +74,11 @@ class BeliefPolicy(TensorDictModuleBase):
         action_key="action",
         is_init_key="is_init",
         task_key="task",
+        step_count_key="step_count",
         diagnostic_keys: tuple = (),
     ) -> None:
         super().__init__()
-        if not isinstance(model, POMDPModel):
-            raise TypeError(f"{type(self).__name__} needs a POMDPModel, got {type(model).__name__}")
+        check_model(type(self).__name__, model)
         if not isinstance(num_particles, int) or num_particles < 1:
             raise ValueError(f"num_particles must be a positive int, got {num_particles!r}")
         self.device = torch.device(device) if device is not None else model.device
@@ -77,17 +89,27 @@ class BeliefPolicy(TensorDictModuleBase):
         self.generator.manual_seed(0 if seed is None else int(seed))
         self.observation_key, self.action_key = observation_key, action_key
         self.is_init_key, self.task_key = is_init_key, task_key
+        self.step_count_key = step_count_key
         self._has_task = len(model.task_spec.keys()) > 0
         self.in_keys = [observation_key, is_init_key] + ([task_key] if self._has_task else [])
-        self.out_keys = [action_key, "ess", *diagnostic_keys]
+        self.out_keys = [action_key, "ess", "belief_update_time", *diagnostic_keys]
         self.belief: TensorDict | None = None
         self._previous_action: torch.Tensor | None = None
+        self._previous_step: torch.Tensor | None = None  # the step_count each row was at
+
+    #: Caches (a reused search tree) are not pickled: a restored policy rebuilds them.
+    _transient_prefixes = ("_reuse",)
 
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
-        """Forget the belief; the next call initialises every row from the initial belief."""
+        """Forget the belief; the next call initialises every row from the initial belief.
+
+        Call it before handing the policy another env's tensordicts mid-episode (or keep one
+        policy per env): otherwise the step-count check raises.
+        """
         self.belief = None
         self._previous_action = None
+        self._previous_step = None
 
     def manual_seed(self, seed: int) -> "BeliefPolicy":
         self.generator.manual_seed(int(seed))
@@ -110,6 +132,10 @@ class BeliefPolicy(TensorDictModuleBase):
         is_init = flat.get(self.is_init_key).reshape(b).bool()
         task = flat.get(self.task_key) if self._has_task else None
         ess = torch.full((b,), float(self.num_particles), device=self.device)
+        step = flat.get(self.step_count_key, None)
+        step = None if step is None else step.reshape(b).to(self.device)
+        self._check_continuation(is_init, step, b)
+        self._previous_step = step
         if self.belief is None or self.belief.batch_size[0] != b:
             is_init = torch.ones_like(is_init)
             self.belief = None
@@ -130,13 +156,41 @@ class BeliefPolicy(TensorDictModuleBase):
                 self.belief[is_init] = fresh
         return ess
 
+    def _check_continuation(self, is_init: torch.Tensor, step: torch.Tensor | None, b: int) -> None:
+        """Raise if a continuing row is not the next step of the episode this policy tracks."""
+        if self.belief is None or step is None or self._previous_step is None:
+            return  # a fresh policy (or one just reset) starts every row anew
+        continuing = ~is_init.to(self.device)
+        if not bool(continuing.any()):
+            return
+        name = type(self).__name__
+        if self._previous_step.shape[0] != b:
+            raise RuntimeError(
+                f"{name}: its belief tracks a batch of {self._previous_step.shape[0]} episodes, but a batch of {b} "
+                "arrives mid-episode (another env?); call policy.reset() before switching envs, "
+                "or use one policy per env"
+            )
+        stale = continuing & (step != self._previous_step + 1)
+        if bool(stale.any()):
+            row = int(stale.nonzero()[0, 0])
+            raise RuntimeError(
+                f"{name}: row {row} arrives at step_count {int(step[row])} after the policy last saw step "
+                f"{int(self._previous_step[row])}: these tensordicts come from another env (or the same "
+                "step twice), and filtering them would continue another episode's belief; call "
+                "policy.reset() before switching envs, or use one policy per env"
+            )
+
     # ------------------------------------------------------------------ acting
     def act(self, belief: TensorDict, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         """Return an action ``int64[B]`` for each belief row and a dict of ``[B, ...]`` diagnostics."""
         raise NotImplementedError
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        update_start = time.perf_counter()
         ess = self.update_belief(tensordict)
+        # Seconds of the belief update, beside the planner's own "planning_time".
+        update_seconds = torch.full(tuple(tensordict.batch_size), time.perf_counter() - update_start)
+        tensordict.set("belief_update_time", update_seconds.to(tensordict.device))
         flat = tensordict.reshape(-1) if tensordict.batch_dims else tensordict.unsqueeze(0)
         action, info = self.act(self.belief, flat)
         action = action.to(self.device).long()

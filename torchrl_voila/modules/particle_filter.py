@@ -24,7 +24,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from torchrl_voila.envs.model import POMDPModel
-from torchrl_voila.envs.validation import POMDPInputError, check_observation
+from torchrl_voila.envs.validation import POMDPInputError, check_action, check_observation
 
 __all__ = ["ParticleFilter", "systematic_resample", "multinomial_resample", "effective_sample_size"]
 
@@ -139,14 +139,18 @@ class ParticleFilter(TensorDictModuleBase):
         """Filter ``belief`` (``[B, P]``) with ``action`` (``[B]``) and ``observation``.
 
         Returns the new belief (same batch) and the effective sample size ``[B]`` of the
-        importance weights.
+        importance weights. A :class:`~torchrl_voila.envs.POMDPInputError` names an action
+        outside ``[0, |A|)`` or an observation outside its spec (a discrete one out of range,
+        a NaN).
         """
         model = self.model
         if belief.batch_dims != 2:
             raise POMDPInputError(f"belief must have batch dims [B, P], got {tuple(belief.batch_size)}")
         b, p = belief.batch_size
-        if action.shape != (b,):
-            raise POMDPInputError(f"action must have shape ({b},) for a belief of batch {(b, p)}, got {tuple(action.shape)}")
+        # Values too (one sync each): the propagation below skips the model's own checks, so
+        # an action or a discrete observation out of range would otherwise be filtered as if
+        # it were a real one.
+        check_action(model, action, torch.Size([b]))
         check_observation(model, observation, torch.Size([b]))
         gen = model._gen(generator)
 

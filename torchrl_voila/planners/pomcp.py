@@ -29,6 +29,7 @@ import time
 import numpy as np
 import torch
 
+from torchrl_voila.envs.validation import NonFiniteModelError, check_budget
 from torchrl_voila.modules.belief_policy import BeliefPolicy
 
 __all__ = ["POMCPPlanner", "HistoryNode"]
@@ -80,7 +81,8 @@ class POMCPPlanner(BeliefPolicy):
     Args:
         model: the POMDP model (planning and belief tracking).
         num_particles: particles of the tracked belief (the root's particle set).
-        time_budget: seconds of search per step (wall clock); ``None`` for no time limit.
+        time_budget: seconds of search per step (wall clock), at most
+            :data:`~torchrl_voila.envs.validation.MAX_TIME_BUDGET`; ``None`` for no time limit.
         num_simulations: cap on simulations per step; ``None`` for no cap. With neither
             given, 1,000 simulations. With both, whichever comes first.
         max_depth: depth limit of a simulation (tree plus rollout); default the model's
@@ -106,6 +108,9 @@ class POMCPPlanner(BeliefPolicy):
     rollouts; a heuristic leaf counts none), ``root_value`` (``max_a Q(root, a)``) and
     ``tree_size`` (nodes). After each call, :attr:`last_tree` holds the root
     :class:`HistoryNode` of the last row.
+
+    A NaN or infinite reward or leaf value from the model raises a
+    :class:`~torchrl_voila.envs.validation.NonFiniteModelError` naming the model.
 
     Examples:
         >>> from torchrl_voila.envs import make
@@ -137,8 +142,7 @@ class POMCPPlanner(BeliefPolicy):
     ) -> None:
         kwargs.setdefault("diagnostic_keys", DIAGNOSTIC_KEYS)
         super().__init__(model, num_particles, **kwargs)
-        if time_budget is not None and not time_budget > 0:
-            raise ValueError(f"time_budget must be positive seconds or None, got {time_budget!r}")
+        time_budget = check_budget("POMCPPlanner", time_budget)
         if num_simulations is not None and (not isinstance(num_simulations, int) or num_simulations < 1):
             raise ValueError(f"num_simulations must be a positive int or None, got {num_simulations!r}")
         if time_budget is None and num_simulations is None:
@@ -301,12 +305,16 @@ class _Search:
     def leaf_value(self, state, depth: int) -> float:
         planner = self.planner
         if planner.rollout == "heuristic":
-            return float(self.model._leaf_value(state, depth, self.generator).item())
-        horizon = min(planner.rollout_depth, planner.max_depth - depth)
-        if horizon <= 0:
-            return 0.0
-        self.num_steps += horizon
-        return float(self.model.random_rollout_value(state, horizon, self.generator).item())
+            value = float(self.model._leaf_value(state, depth, self.generator).item())
+        else:
+            horizon = min(planner.rollout_depth, planner.max_depth - depth)
+            if horizon <= 0:
+                return 0.0
+            self.num_steps += horizon
+            value = float(self.model.random_rollout_value(state, horizon, self.generator).item())
+        if not math.isfinite(value):
+            raise NonFiniteModelError(self.model, f"{planner.rollout} leaf value", value)
+        return value
 
     # ------------------------------------------------------------------ one simulation
     def simulate(self, state) -> float:
@@ -319,7 +327,10 @@ class _Search:
                 node.particles.append(state)  # B(h) <- B(h) + {s}
             action = self.select(node)
             out = model._step(state, planner._actions[action], self.generator)
-            path.append((node, action, float(out["reward"].item())))
+            reward = float(out["reward"].item())
+            if not math.isfinite(reward):  # else UCB1 compares NaNs and picks no action at all
+                raise NonFiniteModelError(model, "reward", reward)
+            path.append((node, action, reward))
             depth += 1
             self.num_steps += 1
             if bool(out["terminated"].item()) or depth >= planner.max_depth:

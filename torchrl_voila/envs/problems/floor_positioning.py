@@ -45,6 +45,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 
 from torchrl_voila.envs.model import POMDPModel
+from torchrl_voila.envs.validation import check_discount, check_number
 
 __all__ = [
     "FloorPositioning",
@@ -159,15 +160,13 @@ class FloorPositioning(POMDPModel):
         seed: int | None = 0,
     ) -> None:
         super().__init__(device=device, seed=seed)
-        for name, value in (("step_size", step_size), ("observation_noise", observation_noise), ("goal_radius", goal_radius)):
-            if not value > 0:
-                raise ValueError(f"{name} must be positive, got {value}")
-        if not 0.0 < discount <= 1.0:
-            raise ValueError(f"discount must lie in (0, 1], got {discount}")
-        if int(max_episode_steps) < 1:
-            raise ValueError(f"max_episode_steps must be >= 1, got {max_episode_steps}")
-        if not rejuvenation_noise >= 0:
-            raise ValueError(f"rejuvenation_noise must be >= 0, got {rejuvenation_noise}")
+        owner = "FloorPositioning"
+        step_size = check_number(owner, "step_size", step_size, low=0, low_open=True)
+        observation_noise = check_number(owner, "observation_noise", observation_noise, low=0, low_open=True)
+        goal_radius = check_number(owner, "goal_radius", goal_radius, low=0, low_open=True)
+        discount = check_discount(owner, discount)
+        max_episode_steps = check_number(owner, "max_episode_steps", max_episode_steps, low=1, integer=True)
+        rejuvenation_noise = check_number(owner, "rejuvenation_noise", rejuvenation_noise, low=0)
         stubs = [tuple(float(v) for v in stub) for stub in stubs]
         for stub in stubs:
             if len(stub) != 3 or not (0.0 < stub[0] < WORLD_WIDTH and 0.0 <= stub[1] < stub[2] <= WORLD_HEIGHT):

@@ -33,6 +33,7 @@ from tensordict import TensorDict
 from torchrl.data import Bounded, Categorical, Composite
 
 from torchrl_voila.envs.model import POMDPModel
+from torchrl_voila.envs.validation import check_discount, check_number
 
 __all__ = ["MARS", "default_episode_steps"]
 
@@ -125,18 +126,15 @@ class MARS(POMDPModel):
         if heuristic not in HEURISTICS:
             raise ValueError(f"heuristic must be one of {HEURISTICS}, got {heuristic!r}")
         self.heuristic = heuristic
-        n, m = int(n), int(m)
-        if n < 3:
-            raise ValueError(f"MARS needs a grid side n >= 3 (start cells (0, n//2 +- 1)), got n={n}")
-        if not 1 <= m <= n * n - NUM_AGENTS:
-            raise ValueError(f"MARS needs 1 <= m <= n*n - 2 = {n * n - 2} rocks, got m={m}")
-        if not 0.0 < discount <= 1.0:
-            raise ValueError(f"discount must lie in (0, 1], got {discount}")
+        # n >= 3: the two start cells are (0, n//2 +- 1); m rocks leave the start cells free.
+        n = check_number("MARS", "n", n, low=3, integer=True)
+        m = check_number("MARS", "m", m, low=1, high=n * n - NUM_AGENTS, integer=True)
         self.n, self.m = n, m
-        self.discount = float(discount)
-        self.max_episode_steps = default_episode_steps(n) if max_episode_steps is None else int(max_episode_steps)
-        if self.max_episode_steps < 1:
-            raise ValueError(f"max_episode_steps must be positive, got {self.max_episode_steps}")
+        self.discount = check_discount("MARS", discount)
+        self.max_episode_steps = (
+            default_episode_steps(n) if max_episode_steps is None
+            else check_number("MARS", "max_episode_steps", max_episode_steps, low=1, integer=True)
+        )
         self.num_agent_actions = FIRST_CHECK + m
         dev = self.device
 

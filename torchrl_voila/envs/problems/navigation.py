@@ -39,6 +39,7 @@ from tensordict import TensorDict
 from torchrl.data import Binary, Bounded, Categorical, Composite
 
 from torchrl_voila.envs.model import POMDPModel
+from torchrl_voila.envs.validation import check_discount, check_number, check_probability
 
 __all__ = [
     "Navigation",
@@ -260,26 +261,16 @@ class Navigation(POMDPModel):
                 f"columns 3 and 9, goal (12, 6)); got size={size}"
             )
         num_candidates = NUM_CELLS - SIZE - 1
-        if not isinstance(num_known_obstacles, int) or not 0 <= num_known_obstacles <= num_candidates:
-            raise ValueError(f"num_known_obstacles must be an int in [0, {num_candidates}], got {num_known_obstacles!r}")
-        for name, value in (
-            ("unknown_obstacle_prob", unknown_obstacle_prob),
-            ("action_noise", action_noise),
-            ("observation_noise", observation_noise),
-            ("rejuvenation_flip_prob", rejuvenation_flip_prob),
-        ):
-            if not 0.0 <= float(value) <= 1.0:
-                raise ValueError(f"{name} must lie in [0, 1], got {value}")
-        if not 0.0 < float(discount) <= 1.0:
-            raise ValueError(f"discount must lie in (0, 1], got {discount}")
         self.size = SIZE
-        self.num_known_obstacles = num_known_obstacles
-        self.unknown_obstacle_prob = float(unknown_obstacle_prob)
-        self.action_noise = float(action_noise)
-        self.observation_noise = float(observation_noise)
-        self.rejuvenation_flip_prob = float(rejuvenation_flip_prob)
-        self.discount = float(discount)
-        self.max_episode_steps = int(max_episode_steps)
+        self.num_known_obstacles = check_number(
+            "Navigation", "num_known_obstacles", num_known_obstacles, low=0, high=num_candidates, integer=True
+        )
+        self.unknown_obstacle_prob = check_probability("Navigation", "unknown_obstacle_prob", unknown_obstacle_prob)
+        self.action_noise = check_probability("Navigation", "action_noise", action_noise)
+        self.observation_noise = check_probability("Navigation", "observation_noise", observation_noise)
+        self.rejuvenation_flip_prob = check_probability("Navigation", "rejuvenation_flip_prob", rejuvenation_flip_prob)
+        self.discount = check_discount("Navigation", discount)
+        self.max_episode_steps = check_number("Navigation", "max_episode_steps", max_episode_steps, low=1, integer=True)
 
         dev = self.device
         self.state_spec = Composite(

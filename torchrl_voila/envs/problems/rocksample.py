@@ -25,6 +25,7 @@ from tensordict import TensorDict
 from torchrl.data import Binary, Categorical, Composite
 
 from torchrl_voila.envs.model import POMDPModel
+from torchrl_voila.envs.validation import check_discount, check_number
 
 __all__ = ["RockSample"]
 
@@ -100,20 +101,18 @@ class RockSample(POMDPModel):
         seed: int | None = 0,
     ) -> None:
         super().__init__(device=device, seed=seed)
-        n, k = int(n), int(k)
-        if n < 1:
-            raise ValueError(f"RockSample: n must be >= 1, got {n}")
-        if not 1 <= k <= n * n:
-            raise ValueError(f"RockSample: k must lie in [1, n*n = {n * n}], got {k}")
-        if half_efficiency_distance <= 0:
-            raise ValueError(f"half_efficiency_distance must be > 0, got {half_efficiency_distance}")
+        n = check_number("RockSample", "n", n, low=1, integer=True)
+        k = check_number("RockSample", "k", k, low=1, high=n * n, integer=True)
+        half_efficiency_distance = check_number(
+            "RockSample", "half_efficiency_distance", half_efficiency_distance, low=0, low_open=True
+        )
         if heuristic not in HEURISTICS:
             raise ValueError(f"RockSample: heuristic must be one of {HEURISTICS}, got {heuristic!r}")
         self.heuristic = heuristic
         self.n, self.k = n, k
-        self.discount = float(discount)
-        self.max_episode_steps = int(max_episode_steps)
-        self.half_efficiency_distance = float(half_efficiency_distance)
+        self.discount = check_discount("RockSample", discount)
+        self.max_episode_steps = check_number("RockSample", "max_episode_steps", max_episode_steps, low=1, integer=True)
+        self.half_efficiency_distance = half_efficiency_distance
 
         if (n, k) in STANDARD_LAYOUTS:
             start, rocks = STANDARD_LAYOUTS[(n, k)]

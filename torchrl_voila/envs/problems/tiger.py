@@ -12,6 +12,7 @@ from tensordict import TensorDict
 from torchrl.data import Categorical, Composite
 
 from torchrl_voila.envs.model import POMDPModel
+from torchrl_voila.envs.validation import check_discount, check_number, check_probability
 
 __all__ = ["Tiger"]
 
@@ -46,11 +47,9 @@ class Tiger(POMDPModel):
         seed: int | None = 0,
     ) -> None:
         super().__init__(device=device, seed=seed)
-        if not 0.0 <= listen_accuracy <= 1.0:
-            raise ValueError(f"listen_accuracy must lie in [0, 1], got {listen_accuracy}")
-        self.listen_accuracy = float(listen_accuracy)
-        self.discount = float(discount)
-        self.max_episode_steps = int(max_episode_steps)
+        self.listen_accuracy = check_probability("Tiger", "listen_accuracy", listen_accuracy)
+        self.discount = check_discount("Tiger", discount)
+        self.max_episode_steps = check_number("Tiger", "max_episode_steps", max_episode_steps, low=1, integer=True)
         self.state_spec = Composite(tiger=Categorical(2, shape=(), device=self.device), device=self.device)
         self.action_spec = Categorical(3, shape=(), device=self.device)
         self.observation_spec = Categorical(2, shape=(), device=self.device)
