@@ -19,14 +19,15 @@ cfg  wall A (x = -3)   wall B (x = 3)    route
 Chosen values (defaults; see :class:`LeggedNavigation`'s arguments):
 
 * Robot: footprint radius 0.4 m, camera 0.6 m above the ground looking ahead (90 degree
-  field of view), ``robot="base"`` or ``"quadruped"``
+  field of view), ``robot="base"`` (``"quadruped"`` is planned)
   (:mod:`~torchrl_voila.envs.mujoco.robots`).
 * Commands (:mod:`~torchrl_voila.envs.mujoco.commands`): forward 1.0 m/s, slow forward
   0.5 m/s, turns in place at 1.0 rad/s, arcs at 0.7 m/s and 0.6 rad/s; each tracked for
   ``decision_time = 0.5`` s. Actuation noise: ``N(0, 0.05^2)`` m/s forward, ``N(0, 0.03^2)``
   m/s lateral, ``N(0, 0.05^2)`` rad/s yaw rate, drawn once per decision.
 * Rough terrain: 30 low slabs (boxes 2-6 cm high) at fixed places. The base robot slides
-  over them (scenery); the quadruped walks on them.
+  over them (scenery); a legged robot would walk on them (they collide for any robot
+  but the base).
 * Obstacles: seven fixed boxes (:data:`OBSTACLES`), none in a wall gap or the goal.
 * Start: ``x ~ U[-9.0, -6.7]``, ``y ~ U[-2.625, 2.625]`` (2.3 x 5.25 m), heading ``+x``, at
   rest; wall configuration uniform over the allowed ones (``wall_config``).
@@ -34,7 +35,7 @@ Chosen values (defaults; see :class:`LeggedNavigation`'s arguments):
   2 cm of a wall, an obstacle or the outer wall), ``-1`` per step; both terminal (the goal
   wins when both hold). Discount 0.99, ``max_episode_steps = 200``.
 * State (:mod:`~torchrl_voila.envs.mujoco.robots`): position, 6D orientation, linear and
-  angular velocities, joint positions and velocities (quadruped), and ``wall_config``
+  angular velocities, joint positions and velocities (for a robot with joints), and ``wall_config``
   (``int64``, 1..5).
 * Observation: the onboard camera's 32x32 RGB frame, ``uint8[3, 32, 32]``, plus independent
   per-pixel ``N(0, pixel_noise^2)`` noise (``pixel_noise = 4`` grey levels), rounded and
@@ -152,7 +153,7 @@ class LeggedNavigation(RobotProblem):
     Args:
         wall_config: ``None`` (uniform over the five), one configuration, or several
             (:func:`parse_wall_configs`).
-        robot: ``"base"`` (default) or ``"quadruped"``.
+        robot: ``"base"`` (the only one so far; ``"quadruped"`` is refused as not implemented).
         start_region: ``(x_low, x_high, y_low, y_high)`` of the uniform start position.
         initial_yaw: the known start heading (rad), or ``None`` for a uniform heading (data).
         pixel_noise, likelihood_std: observation noise and the filter's likelihood width (grey levels).

@@ -74,7 +74,8 @@ class OraclePolicy(TensorDictModuleBase):
         model: a :class:`~torchrl_voila.envs.mujoco.problem.RobotProblem` (``scene_rectangles``,
             ``goal_circles``, ``world_bounds``, ``commands``).
         cell: grid cell size (m).
-        clearance: extra inflation beyond the footprint radius (m).
+        clearance: extra inflation beyond the footprint radius (m); default half the radius
+            (room for actuation noise, and still a way behind TargetFinding's boxes).
         horizon: commands looked ahead.
 
     The env must expose the state (``make(..., expose_state=True)``).
@@ -90,12 +91,12 @@ class OraclePolicy(TensorDictModuleBase):
     in_keys = ["state"]
     out_keys = ["action"]
 
-    def __init__(self, model, *, cell: float | None = None, clearance: float = 0.1, horizon: int = 2) -> None:
+    def __init__(self, model, *, cell: float | None = None, clearance: float | None = None, horizon: int = 2) -> None:
         super().__init__()
         x_lo, x_hi, y_lo, y_hi = model.world_bounds
         self.model = model
         self.cell = float(cell if cell is not None else max(x_hi - x_lo, y_hi - y_lo) / 100)
-        self.clearance = float(clearance)
+        self.clearance = float(0.5 * model.robot.radius if clearance is None else clearance)
         self.horizon = int(horizon)
         self.shape = (math.ceil((y_hi - y_lo) / self.cell), math.ceil((x_hi - x_lo) / self.cell))
         ys = y_lo + self.cell * (torch.arange(self.shape[0]) + 0.5)
