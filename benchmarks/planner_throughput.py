@@ -7,7 +7,8 @@ under the SAME time budget per call. A wrapper on the model instance counts the 
 as Navigation's BFS are not steps and are not counted), so both planners are measured the
 same way. The figure is the ratio: steps/s of each planner over POMCP's on the CPU, for the
 same problem (absolute numbers on a shared machine are noisy; the ratio is measured side by
-side).
+side). For VOPP it also prints its efficiency: simulated steps/s over the steps/s of bare
+batched ``model._step`` calls at VOPP's batch (its ``num_simulations``), in the same run.
 
 Usage::
 
@@ -82,6 +83,24 @@ def measure(planner_name, model, counter, beliefs, budget, planner_kwargs) -> di
     }
 
 
+def raw_step_rate(model, belief, batch: int, repeats: int = 20) -> float:
+    """Steps/s of bare batched ``model._step`` calls on ``batch`` states of ``belief`` (the
+    ceiling a planner's simulated steps per second can approach at that batch)."""
+    generator = torch.Generator(device=model.device).manual_seed(0)
+    flat = belief.reshape(-1)
+    rows = torch.randint(flat.batch_size[0], (batch,), generator=generator, device=model.device)
+    state = flat.get("state")[rows]
+    action = torch.randint(model.num_actions, (batch,), generator=generator, device=model.device)
+    with torch.inference_mode():
+        model._step(state, action, generator)  # warm-up
+        synchronize(model.device)
+        start = time.perf_counter()
+        for _ in range(repeats):
+            model._step(state, action, generator)
+        synchronize(model.device)
+    return batch * repeats / (time.perf_counter() - start)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--problems", nargs="+", default=["navigation", "mars:n=20,m=20"])
@@ -127,6 +146,11 @@ def main(argv=None) -> int:
                     continue
                 if planner_name == "pomcp" and device.type == "cpu":
                     reference = result["steps_per_second"]
+                if planner_name == "vopp":
+                    # Efficiency: VOPP's simulated steps/s over bare model steps at its batch.
+                    batch = build_planner("vopp", model, seed=0).config.num_simulations
+                    result["raw_steps_per_second"] = raw_step_rate(model, beliefs[0], batch)
+                    result["ratio_to_raw_step"] = result["steps_per_second"] / result["raw_steps_per_second"]
                 label = model.name if not kwargs or "(" in model.name else f"{model.name}({','.join(str(v) for v in kwargs.values())})"
                 rows.append({"problem": spec, "model": label, "device": device_name, "planner": planner_name, **result})
                 print(f"  {label:>16} {device_name:>4} {planner_name:>6}: {result['steps_per_second']:,.0f} steps/s", flush=True)
@@ -136,13 +160,14 @@ def main(argv=None) -> int:
 
     print(f"\nSimulated steps per second, {args.budget:g} s per call, {args.repeats} beliefs of "
           f"{args.num_particles} particles, torch threads {torch.get_num_threads()}\n")
-    print("| problem | device | planner | steps/s | simulations/s | ms/call | x POMCP (cpu) |")
-    print("|---|---|---|---|---|---|---|")
+    print("| problem | device | planner | steps/s | simulations/s | ms/call | x POMCP (cpu) | / raw model.step |")
+    print("|---|---|---|---|---|---|---|---|")
     for row in rows:
         ratio = row["ratio_to_pomcp_cpu"]
+        raw = row.get("ratio_to_raw_step")
         print(f"| {row['model']} | {row['device']} | {row['planner']} | {row['steps_per_second']:,.0f} | "
               f"{row['simulations_per_second']:,.0f} | {row['ms_per_call']:.1f} | "
-              f"{'-' if ratio is None else f'{ratio:,.1f}'} |")
+              f"{'-' if ratio is None else f'{ratio:,.1f}'} | {'-' if raw is None else f'{raw:.2f}'} |")
     if args.json:
         from torchrl_voila.data.atomic import atomic_write_json
 

@@ -40,6 +40,7 @@ __all__ = [
     "discounted_return",
     "evaluate",
     "format_table",
+    "paired_difference",
     "planner_uses_budget",
     "register_planner",
     "resolve_planner",
@@ -144,6 +145,8 @@ class EpisodeResult:
         planning_time: mean seconds per step the policy spent choosing its action (the
             policy's ``"planning_time"`` output if it writes one, else wall time per step).
         wall_time: seconds for the whole episode (policy, belief update and env).
+        belief_update_time: mean seconds per step of the policy's belief update (its
+            ``"belief_update_time"`` output; 0 for a policy without one).
     """
 
     seed: int
@@ -154,13 +157,16 @@ class EpisodeResult:
     success: bool
     planning_time: float
     wall_time: float
+    belief_update_time: float = 0.0
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
     @classmethod
     def from_dict(cls, data: Mapping) -> "EpisodeResult":
-        return cls(**{field.name: data[field.name] for field in dataclasses.fields(cls)})
+        # Fields with a default may be missing from files written before they existed.
+        return cls(**{field.name: data[field.name] for field in dataclasses.fields(cls)
+                      if field.name in data or field.default is dataclasses.MISSING})
 
 
 def discounted_return(rewards: torch.Tensor | Sequence[float], discount: float) -> float:
@@ -227,6 +233,9 @@ def run_episode(env, policy, *, seed: int, max_steps: int | None = None) -> Epis
         planning_time = float(rollout.get("planning_time").double().mean())
     else:
         planning_time = wall_time / num_steps
+    belief_update_time = 0.0
+    if "belief_update_time" in rollout.keys():
+        belief_update_time = float(rollout.get("belief_update_time").double().mean())
     return EpisodeResult(
         seed=seed,
         discounted_return=discounted_return(rewards, model.discount),
@@ -236,6 +245,7 @@ def run_episode(env, policy, *, seed: int, max_steps: int | None = None) -> Epis
         success=success,
         planning_time=planning_time,
         wall_time=wall_time,
+        belief_update_time=belief_update_time,
     )
 
 
@@ -448,7 +458,27 @@ def summarize(results: Sequence[EpisodeResult]) -> dict:
         "mean_steps": sum(r.num_steps for r in results) / len(results),
         "mean_planning_time": sum(r.planning_time for r in results) / len(results),
         "mean_wall_time": sum(r.wall_time for r in results) / len(results),
+        "mean_belief_update_time": sum(r.belief_update_time for r in results) / len(results),
     }
+
+
+def paired_difference(results: Sequence[EpisodeResult], baseline: Sequence[EpisodeResult]) -> dict:
+    """Mean discounted-return difference ``results - baseline`` over the seeds both ran, with
+    its 95 % CI (1.96 standard errors of the per-seed differences) and the number of pairs.
+
+    Examples:
+        >>> a = [EpisodeResult(i, 2.0 + i, 0.0, 1, True, True, 0.1, 1.0) for i in range(3)]
+        >>> b = [EpisodeResult(i, 1.0 + i + 0.1 * i, 0.0, 1, True, True, 0.1, 1.0) for i in range(3)]
+        >>> d = paired_difference(a, b)
+        >>> round(d["mean"], 3), round(d["ci95"], 3), d["pairs"]
+        (0.9, 0.113, 3)
+    """
+    by_seed = {r.seed: r.discounted_return for r in baseline}
+    differences = [r.discounted_return - by_seed[r.seed] for r in results if r.seed in by_seed]
+    if not differences:
+        raise ValueError("paired_difference: the two result lists share no seed")
+    mean, ci = _mean_and_ci(differences)
+    return {"mean": mean, "ci95": ci, "pairs": len(differences)}
 
 
 def format_table(

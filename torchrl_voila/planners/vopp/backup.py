@@ -34,7 +34,7 @@ import torch
 
 from torchrl_voila.planners.vopp.tree import VOPPTree, edge_segments
 
-__all__ = ["backup_nodes", "backup_tree"]
+__all__ = ["VALUE_BACKUPS", "backup_nodes", "backup_tree"]
 
 
 def _segment_max(values: torch.Tensor, owner: torch.Tensor, num_segments: int) -> torch.Tensor:
@@ -46,8 +46,20 @@ def _segment_sum(values: torch.Tensor, owner: torch.Tensor, num_segments: int) -
     return torch.zeros(num_segments, dtype=values.dtype, device=values.device).index_add_(0, owner, values)
 
 
-def backup_nodes(tree: VOPPTree, nodes: torch.Tensor, *, eta: float, discount: float) -> None:
-    """Back up the distinct ``nodes`` (their children's values must be current)."""
+#: ``VOPPConfig.value_backup`` values: what a node passes up to its parent edge's ``Q``.
+VALUE_BACKUPS = ("soft", "mean", "policy")
+
+
+def backup_nodes(tree: VOPPTree, nodes: torch.Tensor, *, eta: float, discount: float,
+                 value_backup: str = "soft") -> torch.Tensor:
+    """Back up the distinct ``nodes`` (their children's values must be current).
+
+    Returns the value each node passes up to its parent: ``V(b)`` (eq. 3, ``"soft"``) or the
+    visit-weighted mean ``sum_a N(b, a) Q(b, a) / sum_a N(b, a)`` of its actions
+    (``"mean"``: the return of the simulated policy, free of the optimism that a soft
+    maximum over few-sample estimates adds at every level), or ``"policy"``, the new
+    policy's expectation ``sum_a pi(a|b) Q(b, a)`` over the visited actions.
+    """
     num = nodes.numel()
     num_actions = tree.num_actions
     log_uniform = -math.log(num_actions) / eta
@@ -66,7 +78,7 @@ def backup_nodes(tree: VOPPTree, nodes: torch.Tensor, *, eta: float, discount: f
         tree.node_value.index_copy_(0, nodes, leaf_value)
         tree.node_default_preference.index_copy_(0, nodes, leaf_value + log_uniform)
         tree.node_value_ready.index_copy_(0, nodes, ready | has_leaf)
-        return
+        return leaf_value
 
     visits = tree.edge_visits.index_select(0, edges)
     visited = visits > 0
@@ -106,9 +118,18 @@ def backup_nodes(tree: VOPPTree, nodes: torch.Tensor, *, eta: float, discount: f
     tree.node_value.index_copy_(0, nodes, value)
     tree.node_default_preference.index_copy_(0, nodes, default)
     tree.node_value_ready.index_copy_(0, nodes, ready | internal | has_leaf)
+    if value_backup == "soft":
+        return value
+    if value_backup == "mean":
+        weight = visits
+    else:  # "policy": the new policy's expectation of Q over the visited actions
+        weight = torch.exp(eta_preference - top.index_select(0, owner)).mul_(visited)
+    total = _segment_sum(weight * q, owner, num) / _segment_sum(weight, owner, num).clamp(min=1e-300)
+    return torch.where(internal, total, leaf_value)
 
 
-def backup_tree(tree: VOPPTree, touched: list[torch.Tensor], *, eta: float, discount: float) -> None:
+def backup_tree(tree: VOPPTree, touched: list[torch.Tensor], *, eta: float, discount: float,
+                value_backup: str = "soft") -> None:
     """Back up ``touched[d]`` (distinct nodes of depth ``d``) from the deepest depth to the roots.
 
     After a node's value changes, its parent edge's ``sum_o N V`` moves by the difference of
@@ -132,9 +153,9 @@ def backup_tree(tree: VOPPTree, touched: list[torch.Tensor], *, eta: float, disc
         nodes = touched[depth]
         if nodes.numel() == 0:
             continue
-        backup_nodes(tree, nodes, eta=eta, discount=discount)
+        passed_up = backup_nodes(tree, nodes, eta=eta, discount=discount, value_backup=value_backup)
         if depth > 0:
-            contribution = tree.node_visits.index_select(0, nodes) * tree.node_value.index_select(0, nodes)
+            contribution = tree.node_visits.index_select(0, nodes) * passed_up
             delta = contribution - tree.node_contribution.index_select(0, nodes)
             tree.edge_child_value_sum.index_add_(0, tree.node_parent_edge.index_select(0, nodes), delta)
             tree.node_contribution.index_copy_(0, nodes, contribution)

@@ -70,14 +70,16 @@ import torch
 from tensordict import TensorDictBase
 
 from torchrl_voila.envs.model import POMDPModel
+from torchrl_voila.envs.validation import check_budget
 from torchrl_voila.modules.belief_policy import BeliefPolicy
-from torchrl_voila.planners.vopp.backup import backup_tree
+from torchrl_voila.planners.vopp.backup import VALUE_BACKUPS, backup_tree
+from torchrl_voila.planners.vopp.reuse import child_under, extract_subtrees
 from torchrl_voila.planners.vopp.search import allocate_root_actions, root_policy, simulate, take_rows
 from torchrl_voila.planners.vopp.tree import VOPPTree, edge_segments, empty_tree
 
 __all__ = [
     "DIAGNOSTIC_KEYS", "EXPANSIONS", "FINAL_ACTIONS", "VOPPConfig", "VOPPPlanner", "cpu_threads", "default_config",
-    "plan", "root_action", "select_root_action",
+    "iteration_size", "plan", "root_action", "select_root_action",
 ]
 
 #: Diagnostics written by :class:`VOPPPlanner` (each ``[B]``).
@@ -101,7 +103,12 @@ class VOPPConfig:
         eta: temperature of eqs. (3)-(5).
         num_simulations: simulations per root per iteration.
         num_particles: particles of the tracked belief (:class:`VOPPPlanner` only).
-        time_budget: seconds of wall clock per call (None: no limit).
+        time_budget: seconds of wall clock per call (None: no limit; at most
+            :data:`~torchrl_voila.envs.validation.MAX_TIME_BUDGET`).
+        target_iterations: under a time budget, iterations are sized so that about this many
+            fit in it (:class:`VOPPPlanner` measures the seconds per simulated step of its
+            previous calls; ``num_simulations`` is the most an iteration gets): a budget
+            too small for one full-size level is kept instead of overrun.
         num_iterations: iteration cap (None: no cap). With neither limit, 1 s.
         max_depth: deepest search level (None: the model's ``max_episode_steps``).
         depth_alpha, depth_beta: iteration ``k`` searches to ``floor(beta * k**alpha) + 1``.
@@ -118,6 +125,12 @@ class VOPPConfig:
             the best root ``Q(root, a)`` among the actions with at least
             ``final_visit_floor`` times the most visited action's visits; ``"visits"``, the
             most visited root action.
+        value_backup: what a node passes up to its parent's ``Q``: ``"soft"``, its value
+            ``V(b)`` (eq. 3); ``"mean"``, the visit-weighted mean of its actions' ``Q``
+            (:func:`~torchrl_voila.planners.vopp.backup.backup_nodes`).
+        reuse_tree: :class:`VOPPPlanner` starts each call from the subtree of the last
+            search under the executed action and the received observation
+            (:mod:`~torchrl_voila.planners.vopp.reuse`), instead of a fresh tree.
         widening_k, widening_alpha: progressive widening for continuous observations (models
             without ``observation_key``): an edge has at most ``max(1, k * N(b, a)**alpha)``
             observation children.
@@ -133,6 +146,7 @@ class VOPPConfig:
     num_simulations: int = 1000
     num_particles: int = 20_000
     time_budget: float | None = None
+    target_iterations: float = 4.0
     num_iterations: int | None = None
     max_depth: int | None = None
     depth_alpha: float = 1.0
@@ -142,6 +156,8 @@ class VOPPConfig:
     root_uniform_share: float = 0.0
     final_action: str = "psi"
     final_visit_floor: float = 0.1
+    reuse_tree: bool = False
+    value_backup: str = "soft"
     widening_k: float = 1.0
     widening_alpha: float = 0.5
     max_nodes: int = 1 << 22
@@ -158,8 +174,9 @@ class VOPPConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be a positive int, got {value!r}")
-        if self.time_budget is not None and not self.time_budget > 0:
-            raise ValueError(f"time_budget must be > 0 seconds, got {self.time_budget}")
+        check_budget("VOPPConfig", self.time_budget)
+        if not self.target_iterations >= 1:
+            raise ValueError(f"target_iterations must be >= 1, got {self.target_iterations}")
         if self.num_threads is not None and (not isinstance(self.num_threads, int) or self.num_threads < 1):
             raise ValueError(f"num_threads must be a positive int or None, got {self.num_threads!r}")
         if self.num_iterations is not None and (not isinstance(self.num_iterations, int) or self.num_iterations < 1):
@@ -171,6 +188,8 @@ class VOPPConfig:
                              f"{self.widening_alpha}")
         if self.expansion not in EXPANSIONS:
             raise ValueError(f"expansion must be one of {EXPANSIONS}, got {self.expansion!r}")
+        if self.value_backup not in VALUE_BACKUPS:
+            raise ValueError(f"value_backup must be one of {VALUE_BACKUPS}, got {self.value_backup!r}")
         if self.final_action not in FINAL_ACTIONS:
             raise ValueError(f"final_action must be one of {FINAL_ACTIONS}, got {self.final_action!r}")
         if not 0 <= self.root_uniform_share <= 1 or not 0 <= self.final_visit_floor <= 1:
@@ -306,6 +325,8 @@ def plan(
     *,
     generator: torch.Generator | None = None,
     return_tree: bool = False,
+    step_seconds: float | None = None,
+    tree: VOPPTree | None = None,
     **overrides,
 ):
     """Plan one action for each belief of the batch with one VOPP tree per belief.
@@ -316,6 +337,12 @@ def plan(
         config: settings (default :func:`default_config`); keyword ``overrides`` replace fields.
         generator: randomness (default: the model's generator).
         return_tree: also return the :class:`~torchrl_voila.planners.vopp.tree.VOPPTree`.
+        step_seconds: measured seconds per simulated step (e.g. ``planning_time /
+            num_simulated_steps`` of an earlier call); with a time budget it sizes the
+            iterations (``VOPPConfig.target_iterations``).
+        tree: a tree to go on growing in place (one root per belief row), e.g. the subtree
+            :func:`~torchrl_voila.planners.vopp.reuse.extract_subtrees` kept from the last
+            call; its iterations count on from its depth.
 
     Returns:
         ``(action int64[B], diagnostics)`` with ``[B]`` tensors: ``root_value`` (``V(root)``),
@@ -333,13 +360,33 @@ def plan(
     device = belief.device if belief.device is not None else model.device
     config = (config if config is not None else default_config(model, device)).replace(**overrides)
     with torch.inference_mode(), cpu_threads(config.num_threads if device.type == "cpu" else None):
-        action, info, tree = _plan(model, belief, config, generator)
+        action, info, tree = _plan(model, belief, config, generator, step_seconds, tree)
     # Plain tensors out: inference tensors refuse in-place use outside inference mode.
     action, info = action.clone(), {key: value.clone() for key, value in info.items()}
     return (action, info, tree.clone()) if return_tree else (action, info)
 
 
-def _plan(model, belief, config, generator):
+def iteration_size(config: VOPPConfig, time_budget: float | None, step_seconds: float | None, num_actions: int) -> int:
+    """Simulations per root and iteration: ``num_simulations``, or fewer where a time budget
+    would not hold ``target_iterations`` iterations of them at ``step_seconds`` each step
+    (never fewer than ``min(num_simulations, max(|A|, 64))``, so every root action can be tried).
+
+    Examples:
+        >>> iteration_size(VOPPConfig(num_simulations=1000), 0.01, 4e-6, 9)
+        625
+        >>> iteration_size(VOPPConfig(num_simulations=1000), 0.01, 1e-4, 9)   # the floor
+        64
+        >>> iteration_size(VOPPConfig(num_simulations=1000), 1.0, 4e-6, 9)
+        1000
+    """
+    num_sims = config.num_simulations
+    if time_budget is None or not step_seconds or not math.isfinite(step_seconds) or step_seconds <= 0:
+        return num_sims
+    affordable = int(time_budget / (config.target_iterations * step_seconds))
+    return max(min(num_sims, max(num_actions, 64)), min(num_sims, affordable))
+
+
+def _plan(model, belief, config, generator, step_seconds=None, tree=None):
     if belief.batch_dims == 1:
         belief = belief.unsqueeze(0)
     if belief.batch_dims != 2:
@@ -366,20 +413,30 @@ def _plan(model, belief, config, generator):
         synchronize()
     start = time.perf_counter()
     deadline = start + time_budget if time_budget is not None else None
-    tree = empty_tree(
-        num_roots, model.num_actions, observation_base=base, eta=config.eta,
-        initial_nodes=config.initial_nodes, initial_edges=config.initial_edges,
-        max_nodes=config.max_nodes, max_edges=config.max_edges, device=device, dtype=config.dtype,
-        observation_shape=tuple(model.observation_spec.shape) if widening else None,
-        observation_dtype=model.observation_spec.dtype if widening else torch.float32,
-    )
-    num_sims = config.num_simulations
+    iteration = 0
+    if tree is None:
+        tree = empty_tree(
+            num_roots, model.num_actions, observation_base=base, eta=config.eta,
+            initial_nodes=config.initial_nodes, initial_edges=config.initial_edges,
+            max_nodes=config.max_nodes, max_edges=config.max_edges, device=device, dtype=config.dtype,
+            observation_shape=tuple(model.observation_spec.shape) if widening else None,
+            observation_dtype=model.observation_spec.dtype if widening else torch.float32,
+        )
+    else:
+        if (tree.num_roots, tree.num_actions, tree.widening) != (num_roots, model.num_actions, widening):
+            raise ValueError(
+                f"the given tree (roots {tree.num_roots}, actions {tree.num_actions}, widening {tree.widening}) "
+                f"does not fit this belief and model (roots {num_roots}, actions {model.num_actions}, "
+                f"widening {widening})")
+        # A kept subtree is already this deep: the depth schedule goes on from there.
+        iteration = int(tree.node_depth[: tree.num_nodes].max())
+    num_sims = iteration_size(config, time_budget if num_iterations is None else None, step_seconds, model.num_actions)
     sim_root = torch.arange(num_roots, device=device).repeat_interleave(num_sims)
     # Flat particle ids row * P + particle: one index_select per state leaf per iteration.
     row_offset = (torch.arange(num_roots, device=device) * num_particles).unsqueeze(1)
     particles_flat = belief.get("state").reshape(num_roots * num_particles)
     num_steps = torch.zeros(num_roots, dtype=torch.long, device=device)
-    iteration = 0
+    first_iteration = iteration
     backup_seconds = 0.0  # the last backup's duration: the search stops early enough for one
     while True:
         depth = min(int(config.depth_beta * iteration**config.depth_alpha) + 1, max_depth)
@@ -396,13 +453,14 @@ def _plan(model, belief, config, generator):
                           widening_alpha=config.widening_alpha, deadline=search_deadline, synchronize=synchronize,
                           root_actions=first_actions)
         backup_start = time.perf_counter()
-        backup_tree(tree, record.touched, eta=config.eta, discount=float(model.discount))
+        backup_tree(tree, record.touched, eta=config.eta, discount=float(model.discount),
+                    value_backup=config.value_backup)
         if synchronize is not None:
             synchronize()
         backup_seconds = time.perf_counter() - backup_start
         num_steps += record.num_steps
         iteration += 1
-        if num_iterations is not None and iteration >= num_iterations:
+        if num_iterations is not None and iteration - first_iteration >= num_iterations:
             break
         if deadline is not None:
             if synchronize is not None:
@@ -423,7 +481,7 @@ def _plan(model, belief, config, generator):
     full = torch.full((num_roots,), tree.is_full, dtype=torch.bool, device=device)
     info = {
         "root_value": tree.node_value[:num_roots].float(),
-        "num_iterations": torch.full((num_roots,), iteration, dtype=torch.long, device=device),
+        "num_iterations": torch.full((num_roots,), iteration - first_iteration, dtype=torch.long, device=device),
         "num_simulated_steps": num_steps,
         "tree_size": tree_size,
         "search_depth": search_depth,
@@ -476,6 +534,8 @@ class VOPPPlanner(BeliefPolicy):
         if generator is not None:
             self.generator = generator
         self.config = config
+        self._step_seconds: float | None = None  # measured by the previous call (sizes iterations)
+        self._reuse_tree: VOPPTree | None = None  # the last search (reuse_tree); never pickled
 
     @classmethod
     def default_config(cls, model: POMDPModel, device=None) -> VOPPConfig:
@@ -488,5 +548,34 @@ class VOPPPlanner(BeliefPolicy):
         with cpu_threads(self.config.num_threads if on_cpu else None):
             return super().forward(tensordict)
 
+    def reset(self) -> None:
+        super().reset()
+        self._reuse_tree = None
+
+    def _kept_subtree(self, belief, tensordict) -> VOPPTree | None:
+        """The last tree's subtree under the executed action and the new observation, rows
+        at an episode start getting a fresh root; None without a tree to reuse."""
+        tree, previous = getattr(self, "_reuse_tree", None), self._previous_action
+        if tree is None or previous is None or tree.num_roots != belief.batch_size[0]:
+            return None
+        observation = tensordict.get(self.observation_key).to(self.device)
+        child = child_under(tree, self.model, previous, observation)
+        is_init = tensordict.get(self.is_init_key).reshape(-1).to(self.device).bool()
+        child = torch.where(is_init, -1, child)
+        if not bool((child >= 0).any()):
+            return None
+        return extract_subtrees(tree, child, eta=self.config.eta)
+
     def act(self, belief, tensordict):
-        return plan(self.model, belief, self.config, generator=self.generator)
+        if not self.config.reuse_tree:
+            action, info = plan(self.model, belief, self.config, generator=self.generator,
+                                step_seconds=self._step_seconds)
+        else:
+            with torch.inference_mode():
+                kept = self._kept_subtree(belief, tensordict)
+            action, info, self._reuse_tree = plan(self.model, belief, self.config, generator=self.generator,
+                                                  step_seconds=self._step_seconds, tree=kept, return_tree=True)
+        steps = int(info["num_simulated_steps"].sum())
+        if steps:  # the cost of a step here, for the next call's iteration size
+            self._step_seconds = float(info["planning_time"][0]) / steps
+        return action, info
