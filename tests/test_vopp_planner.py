@@ -331,3 +331,131 @@ def test_planner_defaults_and_overrides():
     assert policy.config.time_budget == 0.1 and policy.config.num_simulations == 123
     assert policy.config.eta == VOPPPlanner.default_config(model).eta
     assert set(DIAGNOSTIC_KEYS) <= set(policy.out_keys)
+
+
+# ---------------------------------------------------------------------- root decisions
+def test_systematic_root_allocation_shares_particles_across_actions():
+    from torchrl_voila.planners.vopp.search import allocate_root_actions
+
+    policy = torch.tensor([[0.5, 0.3, 0.2, 0.0], [0.25, 0.25, 0.25, 0.25]], dtype=torch.float64)
+    action, block = allocate_root_actions(policy, 100, 0.0, torch.Generator().manual_seed(0))
+    counts = torch.bincount(action[:100], minlength=4), torch.bincount(action[100:], minlength=4)
+    # Systematic sampling: every count is within one of its expectation; an action of
+    # probability 0 gets none.
+    assert (counts[0] - torch.tensor([50, 30, 20, 0])).abs().max() <= 1 and counts[0][3] == 0
+    assert counts[1].tolist() == [25, 25, 25, 25]
+    # The j-th simulation of every action uses block particle j: blocks 0.. n_a - 1.
+    for root in range(2):
+        for a in range(4):
+            mine = block[root * 100 : (root + 1) * 100][action[root * 100 : (root + 1) * 100] == a]
+            assert mine.tolist() == list(range(int(counts[root][a])))
+    # A uniform share mixes the policy with uniform: 0.5 * policy + 0.5 / 4.
+    action, _ = allocate_root_actions(policy[:1], 1000, 0.5, torch.Generator().manual_seed(0))
+    expected = torch.tensor([375, 275, 225, 125])
+    assert (torch.bincount(action, minlength=4) - expected).abs().max() <= 1
+
+
+def test_common_particles_make_the_root_values_paired():
+    # Tiger at the uniform belief with leaf 0: after one depth-1 iteration with common
+    # particles, the two door actions meet the same tigers, so Q(open left) + Q(open right) =
+    # -90 exactly (each particle pays -100 on one door and +10 on the other).
+    model = Tiger(seed=0)
+    belief = tiger_belief(0.5, 999)
+    _, _, tree = run(model, belief, num_iterations=1, num_simulations=300, common_particles=True,
+                     root_uniform_share=1.0, return_tree=True)
+    roots = torch.tensor([0])
+    from torchrl_voila.planners.vopp.tree import edge_segments
+    _, _, _, edges = edge_segments(tree, roots)
+    q = tree.edge_reward_sum[edges] / tree.edge_visits[edges]
+    assert tree.edge_visits[edges].tolist() == [100.0, 100.0, 100.0]
+    assert q[1].item() + q[2].item() == pytest.approx(-90.0, abs=1e-9)
+    # Without common particles the two doors see different tigers.
+    _, _, tree = run(model, belief, num_iterations=1, num_simulations=300, return_tree=True)
+    _, _, _, edges = edge_segments(tree, roots)
+    q = tree.edge_reward_sum[edges] / tree.edge_visits[edges].clamp(min=1)
+    assert q[1].item() + q[2].item() != pytest.approx(-90.0, abs=1e-6)
+
+
+def test_final_action_rules():
+    from torchrl_voila.planners.vopp.planner import select_root_action
+    from torchrl_voila.planners.vopp.tree import add_edges, empty_tree, reserve_edges
+
+    tree = empty_tree(1, 3, observation_base=1, eta=1.0)
+    reserve_edges(tree, 3)
+    edges = add_edges(tree, torch.zeros(3, dtype=torch.long), torch.arange(3), torch.zeros(3, dtype=torch.float64))
+    # Psi favours action 0 (locked in early), Q favours action 1, action 2 has a lucky but
+    # rarely tried estimate; visits favour action 0.
+    tree.edge_preference[edges] = torch.tensor([5.0, 1.0, 0.0], dtype=torch.float64)
+    tree.edge_visits[edges] = torch.tensor([100.0, 50.0, 5.0], dtype=torch.float64)
+    tree.edge_reward_sum[edges] = torch.tensor([100.0, 100.0, 50.0], dtype=torch.float64)  # Q = 1, 2, 10
+    assert select_root_action(tree, "psi").item() == 0
+    assert select_root_action(tree, "visits").item() == 0
+    assert select_root_action(tree, "q", visit_floor=0.1).item() == 1  # 5 < 0.1 * 100
+    assert select_root_action(tree, "q", visit_floor=0.0).item() == 2
+    # Q includes the discounted children values.
+    tree.edge_child_value_sum[edges] = torch.tensor([1000.0, 0.0, 0.0], dtype=torch.float64)
+    assert select_root_action(tree, "q", discount=0.5).item() == 0  # (100 + 500) / 100 = 6 > 2
+
+
+@pytest.mark.parametrize("expansion", ["single", "paper"])
+def test_expansion_schemes_tree_invariants(expansion):
+    # CoinChain with 3 actions: "paper" runs every simulation to the depth limit, so iteration k
+    # reaches depth k + 1 and creates nodes at every level; "single" stops each simulation at
+    # its first new node. Visit sums and the backed-up values hold either way.
+    model = CoinChain(num_actions=3, discount=0.9)
+    belief = model.initial_belief(200).unsqueeze(0)
+    action, info, tree = run(model, belief, num_iterations=5, num_simulations=300, expansion=expansion,
+                             return_tree=True)
+    check_tree_invariants(tree)
+    n = tree.num_nodes
+    if expansion == "paper":
+        assert info["search_depth"].item() == 5
+        # Every simulation of the last iteration reached depth 5: 300 arrivals there.
+        assert tree.node_visits[:n][tree.node_depth[:n] == 5].sum().item() == 300
+    else:
+        # Each simulation creates at most one node per iteration.
+        assert n - 1 <= 5 * 300
+    # Psi backed up from the deepest level: the root value is finite and the root's visits
+    # equal all simulations of all iterations.
+    roots = torch.tensor([0])
+    from torchrl_voila.planners.vopp.tree import edge_segments
+    _, _, _, edges = edge_segments(tree, roots)
+    assert tree.edge_visits[edges].sum().item() == 5 * 300
+    assert math.isfinite(info["root_value"].item())
+
+
+@pytest.mark.parametrize("value_backup", ["soft", "mean", "policy"])
+def test_value_backups_agree_on_one_action_and_order_as_expected(value_backup):
+    # One action: every backup passes up Q itself, so the root value is the exact discounted sum.
+    model = CoinChain(num_actions=1, discount=0.9)
+    belief = model.initial_belief(100).unsqueeze(0)
+    _, info, tree = run(model, belief, num_iterations=6, num_simulations=50, value_backup=value_backup,
+                        return_tree=True)
+    assert tree.node_value[0].item() == pytest.approx(discounted_ones(6, 0.9), abs=1e-9)
+    check_tree_invariants(tree)
+
+
+def test_mean_backup_passes_up_the_visit_weighted_mean():
+    # Three actions paying 1, 2, 3 per step: every internal node passes up (in its parent
+    # edge's child sum) exactly sum_a N(b, a) Q(b, a) / sum_a N(b, a), a value no larger than
+    # the best action's, where the soft maximum would pass up V(b) >= that mean.
+    from torchrl_voila.planners.vopp.tree import edge_segments
+    model = CoinChain(num_actions=3, discount=0.9, action_bonus=1.0)
+    belief = model.initial_belief(100).unsqueeze(0)
+    _, _, tree = run(model, belief, num_iterations=4, num_simulations=300, max_depth=4, value_backup="mean",
+                     return_tree=True)
+    check_tree_invariants(tree)
+    depth_one = (tree.node_depth[: tree.num_nodes] == 1).nonzero().squeeze(1)
+    checked = 0
+    for node in depth_one.tolist():
+        _, _, _, edges = edge_segments(tree, torch.tensor([node]))
+        visits = tree.edge_visits[edges]
+        if visits.sum() == 0:
+            continue
+        q = (tree.edge_reward_sum[edges] + 0.9 * tree.edge_child_value_sum[edges]) / visits.clamp(min=1)
+        mean = float((visits * q).sum() / visits.sum())
+        passed_up = float(tree.node_contribution[node] / tree.node_visits[node])
+        assert passed_up == pytest.approx(mean, abs=1e-9)
+        assert passed_up <= float(q.max()) + 1e-9 and passed_up <= float(tree.node_value[node]) + 1e-9
+        checked += 1
+    assert checked > 0
