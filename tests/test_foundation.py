@@ -69,9 +69,15 @@ class GaussianWalk(POMDPModel):
         return torch.distributions.Normal(next_state["x"], 1.0).log_prob(observation[:, 0])
 
 
+#: Wall-clock diagnostics: seeds cannot make them repeat.
+TIMING_KEYS = ("planning_time", "belief_update_time")
+
+
 def assert_same(td_a, td_b):
     assert set(td_a.keys(True, True)) == set(td_b.keys(True, True))
     for key in td_a.keys(True, True):
+        if key in TIMING_KEYS:
+            continue
         assert torch.equal(td_a[key], td_b[key]), key
 
 
