@@ -106,7 +106,8 @@ class VOPPConfig:
         time_budget: seconds of wall clock per call (None: no limit; at most
             :data:`~torchrl_voila.envs.validation.MAX_TIME_BUDGET`).
         target_iterations: under a time budget, iterations are sized so that about this many
-            fit in it (:class:`VOPPPlanner` measures the seconds per simulated step of its
+            fit in it (default 1: no iteration is planned to outlast the budget; more
+            iterations of fewer simulations rank the root actions on fewer samples) (:class:`VOPPPlanner` measures the seconds per simulated step of its
             previous calls; ``num_simulations`` is the most an iteration gets): a budget
             too small for one full-size level is kept instead of overrun.
         num_iterations: iteration cap (None: no cap). With neither limit, 1 s.
@@ -146,7 +147,7 @@ class VOPPConfig:
     num_simulations: int = 1000
     num_particles: int = 20_000
     time_budget: float | None = None
-    target_iterations: float = 4.0
+    target_iterations: float = 1.0
     num_iterations: int | None = None
     max_depth: int | None = None
     depth_alpha: float = 1.0
@@ -372,9 +373,9 @@ def iteration_size(config: VOPPConfig, time_budget: float | None, step_seconds: 
     (never fewer than ``min(num_simulations, max(|A|, 64))``, so every root action can be tried).
 
     Examples:
-        >>> iteration_size(VOPPConfig(num_simulations=1000), 0.01, 4e-6, 9)
+        >>> iteration_size(VOPPConfig(num_simulations=1000, target_iterations=4), 0.01, 4e-6, 9)
         625
-        >>> iteration_size(VOPPConfig(num_simulations=1000), 0.01, 1e-4, 9)   # the floor
+        >>> iteration_size(VOPPConfig(num_simulations=1000, target_iterations=4), 0.01, 1e-4, 9)   # the floor
         64
         >>> iteration_size(VOPPConfig(num_simulations=1000), 1.0, 4e-6, 9)
         1000
