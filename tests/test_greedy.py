@@ -77,3 +77,22 @@ def test_greedy_planner_caps_its_model_steps_on_large_action_sets():
 def test_bad_sample_counts_are_refused(bad):
     with pytest.raises(ValueError, match="num_samples"):
         GreedyPlanner(Tiger(), num_samples=bad)
+
+
+@pytest.mark.parametrize("planner", ["greedy", "vopp"])
+def test_non_finite_rewards_are_an_error_naming_the_model(planner):
+    from torchrl_voila.envs.validation import NonFiniteModelError
+    from torchrl_voila.planners import VOPPPlanner
+
+    class NaNTiger(Tiger):
+        def _step(self, state, action, generator):
+            out = super()._step(state, action, generator)
+            out["reward"] = torch.where(action == 1, float("nan"), out["reward"])
+            return out
+
+    env = make("tiger", seed=0)
+    model = NaNTiger(seed=0)
+    policy = (GreedyPlanner(model, num_particles=100) if planner == "greedy"
+              else VOPPPlanner(model, num_iterations=2, num_simulations=50, num_particles=100))
+    with pytest.raises(NonFiniteModelError, match="NaNTiger"):
+        env.rollout(1, policy=policy)

@@ -176,12 +176,15 @@ def test_beats_random_on_tiger():
 
 
 def test_terminal_problem_rocksample():
+    # At RockSample(7, 8)'s start (0, 3) with no rock underfoot, WEST (off the grid) and SAMPLE
+    # both pay -100; walking east and exiting is worth 10 * 0.95**6 = 7.35 with the heuristic
+    # leaf, so POMCP must avoid both and value the root above zero.
     model = make_model("rocksample", n=7, k=8)
-    planner = POMCPPlanner(model, num_simulations=100, num_particles=500, seed=0)
+    planner = POMCPPlanner(model, num_simulations=300, num_particles=500, rollout="heuristic", seed=0)
     belief = model.initial_belief(500)
     action, info = planner.plan(belief)
-    assert 0 <= action < model.num_actions
-    assert info["num_simulations"] == 100 and np.isfinite(info["root_value"])
+    assert action not in (3, 4)  # WEST, SAMPLE
+    assert info["num_simulations"] == 300 and 0 < info["root_value"] < 100
 
 
 def test_continuous_observations_use_progressive_widening():

@@ -78,7 +78,7 @@ def test_children_respect_the_widening_bound(k, alpha):
     visits, children = tree.edge_visits[:m], tree.edge_num_children[:m]
     limit = torch.floor(k * visits**alpha).clamp(min=1)
     assert bool((children <= limit).all())
-    assert bool((children >= 1).all() | (visits == 0).any())  # every visited edge has a child
+    assert bool((children[visits > 0] >= 1).all())  # every visited edge has a child (nothing terminates)
     # Children of an edge = nodes whose parent is that edge.
     n = tree.num_nodes
     per_edge = torch.bincount(tree.node_parent_edge[tree.num_roots : n], minlength=m)

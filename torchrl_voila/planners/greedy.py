@@ -16,6 +16,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 
+from torchrl_voila.envs.validation import NonFiniteModelError
 from torchrl_voila.modules.belief_policy import BeliefPolicy
 from torchrl_voila.planners.vopp.search import take_rows
 
@@ -72,10 +73,7 @@ def one_step_values(
         leaf = model._leaf_value(nxt.get("state"), 1, generator).double()
         value = reward + float(model.discount) * torch.where(alive, leaf, torch.zeros_like(leaf))
         if not bool(torch.isfinite(value).all()):
-            raise ValueError(
-                f"{model.name}: non-finite reward or leaf value in a one-step lookahead; "
-                "the model's step or leaf_value returns NaN or inf"
-            )
+            raise NonFiniteModelError(model, "reward or leaf value", value[~torch.isfinite(value)][0].item())
         return value.reshape(num_rows, num_samples, num_actions).mean(1).clone()
 
 

@@ -70,7 +70,7 @@ import torch
 from tensordict import TensorDictBase
 
 from torchrl_voila.envs.model import POMDPModel
-from torchrl_voila.envs.validation import check_budget
+from torchrl_voila.envs.validation import NonFiniteModelError, check_budget
 from torchrl_voila.modules.belief_policy import BeliefPolicy
 from torchrl_voila.planners.vopp.backup import VALUE_BACKUPS, backup_tree
 from torchrl_voila.planners.vopp.reuse import child_under, extract_subtrees
@@ -456,6 +456,11 @@ def _plan(model, belief, config, generator, step_seconds=None, tree=None):
         backup_start = time.perf_counter()
         backup_tree(tree, record.touched, eta=config.eta, discount=float(model.discount),
                     value_backup=config.value_backup)
+        # A NaN or infinite reward or leaf value reaches the roots' values in this backup: one
+        # check per iteration instead of one per level.
+        root_values = tree.node_value[:num_roots]
+        if not bool(torch.isfinite(root_values).all()):
+            raise NonFiniteModelError(model, "reward or leaf value", root_values[~torch.isfinite(root_values)][0].item())
         if synchronize is not None:
             synchronize()
         backup_seconds = time.perf_counter() - backup_start
