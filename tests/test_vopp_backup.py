@@ -131,7 +131,11 @@ def randomise_statistics(tree, edges, children, depth, rng, touched_nodes):
 
 
 def reference_backup(tree, edges, children, touched, eta, discount):
-    """The backup written plainly: one node, one edge at a time; children sums from scratch."""
+    """The backup from the paper's equations, one node at a time: eq. (4)'s Q from the
+    children's values and visit frequencies (no incremental sums), PORPP's update, eq. (3) over
+    a dense row of all |A| actions (no shared-default shortcut). The project's decisions
+    (a node's first value is the eta-soft mean of its Q; a leaf's value is its mean leaf value)
+    are the documented ones of planners/vopp/backup.py."""
     num_actions = tree.num_actions
     log_uniform = -math.log(num_actions) / eta
     value = tree.node_value.tolist()
@@ -153,9 +157,9 @@ def reference_backup(tree, edges, children, touched, eta, discount):
             node_edges = edges_of.get(b, [])
             visited = [e for e in node_edges if visits[e] > 0]
             q = {}
-            for e in visited:
-                future = sum(node_visits[c] * value[c] for c in children_of.get(e, []))
-                q[e] = (rewards[e] + discount * future) / visits[e]
+            for e in visited:  # eq. (4): p(o | b, a) = N(b, a, o) / N(b, a); terminal outcomes add 0
+                future = sum(node_visits[c] / visits[e] * value[c] for c in children_of.get(e, []))
+                q[e] = rewards[e] / visits[e] + discount * future
             if visited:
                 if not ready[b]:
                     soft_mean = math.log(sum(math.exp(eta * q[e]) for e in visited) / len(visited)) / eta
@@ -165,12 +169,13 @@ def reference_backup(tree, edges, children, touched, eta, discount):
                         preference[e] = default[b]
                 else:
                     old_value = value[b]
-                for e in visited:
+                for e in visited:  # PORPP: Psi(b, a) <- Psi(b, a) - V(b) + Q(b, a)
                     preference[e] = preference[e] - old_value + q[e]
-                terms = [eta * preference[e] for e in node_edges]
-                terms += [eta * default[b]] * (num_actions - len(node_edges))
-                top = max(terms)
-                value[b] = (top + math.log(sum(math.exp(t - top) for t in terms))) / eta
+                # eq. (3) over the dense row of all |A| actions (unvisited: the shared default).
+                row = [default[b]] * num_actions
+                for e in node_edges:
+                    row[int(tree.edge_action[e])] = preference[e]
+                value[b] = math.log(sum(math.exp(eta * psi) for psi in row)) / eta
                 ready[b] = True
             else:
                 if leaf_count[b] > 0:
