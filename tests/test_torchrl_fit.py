@@ -25,7 +25,7 @@ from torchrl_voila._gymnasium import GYM_IDS
 from torchrl_voila.envs import make
 from torchrl_voila.envs.gym import POMDPGymEnv
 from torchrl_voila.envs.problems import Tiger
-from torchrl_voila.planners import POMCPPlanner, RandomPlanner, VOPPPlanner
+from torchrl_voila.planners import GreedyPlanner, POMCPPlanner, RandomPlanner, VOPPPlanner
 
 
 def _planners(model):
@@ -130,7 +130,7 @@ def test_the_same_step_twice_is_refused():
 
 
 # ---------------------------------------------------------------------- SerialEnv.model
-@pytest.mark.parametrize("cls", [RandomPlanner, POMCPPlanner])
+@pytest.mark.parametrize("cls", [RandomPlanner, POMCPPlanner, VOPPPlanner, GreedyPlanner])
 def test_serial_env_model_list_gets_a_pointer_to_make_model(cls):
     env = SerialEnv(2, functools.partial(make, "tiger"))
     env.reset()  # starts the sub-envs

@@ -70,7 +70,7 @@ import torch
 from tensordict import TensorDictBase
 
 from torchrl_voila.envs.model import POMDPModel
-from torchrl_voila.envs.validation import NonFiniteModelError, check_budget
+from torchrl_voila.envs.validation import NonFiniteModelError, check_budget, check_model
 from torchrl_voila.modules.belief_policy import BeliefPolicy
 from torchrl_voila.planners.vopp.backup import VALUE_BACKUPS, backup_tree
 from torchrl_voila.planners.vopp.reuse import child_under, extract_subtrees
@@ -531,6 +531,7 @@ class VOPPPlanner(BeliefPolicy):
         generator: torch.Generator | None = None,
         **kwargs,
     ) -> None:
+        model = check_model("VOPPPlanner", model)  # before default_config reads its device
         fields = {field.name for field in dataclasses.fields(VOPPConfig)}
         overrides = {key: kwargs.pop(key) for key in list(kwargs) if key in fields}
         config = config if config is not None else default_config(model, device)
