@@ -74,7 +74,7 @@ from torchrl_voila.envs.validation import NonFiniteModelError, check_budget, che
 from torchrl_voila.modules.belief_policy import BeliefPolicy
 from torchrl_voila.planners.vopp.backup import VALUE_BACKUPS, backup_tree
 from torchrl_voila.planners.vopp.reuse import child_under, extract_subtrees
-from torchrl_voila.planners.vopp.search import allocate_root_actions, root_policy, simulate, take_rows
+from torchrl_voila.planners.vopp.search import allocate_root_actions, root_edge_table, root_policy, simulate, take_rows
 from torchrl_voila.planners.vopp.tree import VOPPTree, edge_segments, empty_tree
 
 __all__ = [
@@ -278,24 +278,18 @@ def select_root_action(tree: VOPPTree, rule: str = "psi", *, discount: float = 1
     fallback, _ = root_action(tree)
     if rule == "psi":
         return fallback
-    num_roots, num_actions = tree.num_roots, tree.num_actions
-    roots = torch.arange(num_roots, device=tree.node_value.device)
-    _, _, owner, edges = edge_segments(tree, roots)
-    visits = tree.edge_visits.index_select(0, edges)
+    table = root_edge_table(tree)
+    has_edge = table >= 0
+    edge = table.clamp(min=0)
+    visits = torch.where(has_edge, tree.edge_visits[edge], 0.0)
     if rule == "visits":
-        score = visits
-        eligible = visits > 0
+        score, eligible = visits, visits > 0
     else:
-        q = (tree.edge_reward_sum.index_select(0, edges)
-             + discount * tree.edge_child_value_sum.index_select(0, edges)) / visits.clamp(min=1)
-        most = torch.zeros(num_roots, dtype=visits.dtype, device=roots.device).scatter_reduce_(
-            0, owner, visits, "amax", include_self=True)
-        eligible = (visits > 0) & (visits >= visit_floor * most.index_select(0, owner))
+        q = (tree.edge_reward_sum[edge] + discount * tree.edge_child_value_sum[edge]) / visits.clamp(min=1)
+        most = visits.max(1, keepdim=True).values
+        eligible = (visits > 0) & (visits >= visit_floor * most)
         score = q
-    table = torch.full((num_roots * num_actions,), -math.inf, dtype=score.dtype, device=roots.device)
-    table.index_copy_(0, owner * num_actions + tree.edge_action.index_select(0, edges),
-                      torch.where(eligible, score, -math.inf))
-    best, action = table.view(num_roots, num_actions).max(1)
+    best, action = torch.where(eligible, score, -math.inf).max(1)
     return torch.where(torch.isfinite(best), action, fallback)
 
 

@@ -21,26 +21,16 @@ import math
 import torch
 
 from torchrl_voila.planners.vopp.keys import EMPTY, empty_table, insert_or_grow
+from torchrl_voila.planners.vopp.search import root_edges
 from torchrl_voila.planners.vopp.tree import (
     _EDGE_FIELDS,
     _NODE_FIELDS,
     NO_EDGE,
     VOPPTree,
-    edge_segments,
     find_children,
 )
 
 __all__ = ["child_under", "extract_subtrees"]
-
-
-def _root_edge(tree: VOPPTree, action: torch.Tensor) -> torch.Tensor:
-    """The edge ``(root b, action[b])`` per root, -1 where the search never took it."""
-    num_roots, num_actions = tree.num_roots, tree.num_actions
-    roots = torch.arange(num_roots, device=action.device)
-    _, _, owner, edges = edge_segments(tree, roots)
-    table = torch.full((num_roots * num_actions,), -1, dtype=torch.long, device=action.device)
-    table.index_copy_(0, owner * num_actions + tree.edge_action.index_select(0, edges), edges)
-    return table.index_select(0, roots * num_actions + action.long())
 
 
 def child_under(tree: VOPPTree, model, action: torch.Tensor, observation: torch.Tensor) -> torch.Tensor:
@@ -49,7 +39,7 @@ def child_under(tree: VOPPTree, model, action: torch.Tensor, observation: torch.
     Discrete observations look the child up by its key; with progressive widening the
     child of the edge whose stored observation is nearest (Euclidean) to ``observation[b]``.
     """
-    edge = _root_edge(tree, action)
+    edge = root_edges(tree, torch.arange(tree.num_roots, device=action.device), action.long())
     found = edge >= 0
     child = torch.full_like(edge, -1)
     if not bool(found.any()):

@@ -43,7 +43,8 @@ from torchrl_voila.planners.vopp.tree import (
 )
 from torchrl_voila.planners.vopp.widening import resample_within_children, widen_children
 
-__all__ = ["SearchRecord", "allocate_root_actions", "root_policy", "sample_actions", "simulate", "take_rows"]
+__all__ = ["SearchRecord", "allocate_root_actions", "root_edge_table", "root_edges", "root_policy", "sample_actions", "simulate",
+           "take_rows"]
 
 
 @dataclass
@@ -128,16 +129,24 @@ def sample_actions(
     return action, edge
 
 
-def root_policy(tree: VOPPTree, eta: float) -> torch.Tensor:
-    """The roots' policies ``softmax(eta Psi(root, :))`` (eq. 5) as a dense ``[B, |A|]`` table.
+def root_edge_table(tree: VOPPTree) -> torch.Tensor:
+    """The roots' edges as a dense ``[B, |A|]`` table of edge ids (-1: no edge yet).
 
     Only the roots are ever laid out densely (``B x |A|`` is small even for MARS(50, 50)).
     """
     num_roots, num_actions = tree.num_roots, tree.num_actions
     roots = torch.arange(num_roots, device=tree.node_value.device)
     _, _, owner, edges = edge_segments(tree, roots)
-    preference = tree.node_default_preference[:num_roots].unsqueeze(1).repeat(1, num_actions)
-    preference[owner, tree.edge_action.index_select(0, edges)] = tree.edge_preference.index_select(0, edges)
+    table = torch.full((num_roots * num_actions,), -1, dtype=torch.long, device=roots.device)
+    table.index_copy_(0, owner * num_actions + tree.edge_action.index_select(0, edges), edges)
+    return table.view(num_roots, num_actions)
+
+
+def root_policy(tree: VOPPTree, eta: float) -> torch.Tensor:
+    """The roots' policies ``softmax(eta Psi(root, :))`` (eq. 5), ``[B, |A|]``."""
+    table = root_edge_table(tree)
+    default = tree.node_default_preference[: tree.num_roots].unsqueeze(1)
+    preference = torch.where(table >= 0, tree.edge_preference[table.clamp(min=0)], default)
     return torch.softmax(eta * preference, dim=1)
 
 
@@ -182,14 +191,9 @@ def allocate_root_actions(
     return action, block
 
 
-def _root_edges(tree: VOPPTree, sim_root: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-    """The edge ``(root, action)`` per simulation, -1 where it does not exist yet."""
-    num_roots, num_actions = tree.num_roots, tree.num_actions
-    roots = torch.arange(num_roots, device=sim_root.device)
-    _, _, owner, edges = edge_segments(tree, roots)
-    table = torch.full((num_roots * num_actions,), -1, dtype=torch.long, device=sim_root.device)
-    table.index_copy_(0, owner * num_actions + tree.edge_action.index_select(0, edges), edges)
-    return table.index_select(0, sim_root * num_actions + action)
+def root_edges(tree: VOPPTree, sim_root: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    """The edge ``(sim_root[i], action[i])`` per simulation, -1 where it does not exist yet."""
+    return root_edge_table(tree).view(-1).index_select(0, sim_root * tree.num_actions + action)
 
 
 def take_rows(td: TensorDictBase, index: torch.Tensor) -> TensorDictBase:
@@ -282,7 +286,7 @@ def simulate(
         num_sims = group.numel()
         sim_node = nodes.index_select(0, group)
         if level == 0 and root_actions is not None:
-            action, edge = root_actions, _root_edges(tree, sim_node, root_actions)
+            action, edge = root_actions, root_edges(tree, sim_node, root_actions)
         else:
             action, edge = sample_actions(tree, nodes, group, eta, generator)
 
