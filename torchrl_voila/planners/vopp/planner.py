@@ -25,11 +25,11 @@ Decisions (architecture.md 3.4 asks for them to be written down):
   (:mod:`~torchrl_voila.planners.vopp.backup`). In-tree actions are *sampled* from
   ``softmax(eta Psi)`` (eq. 5): a mixture of the visited edges and a uniform draw over the
   unvisited actions.
-* **Single expansion** (default, ``single_expansion=True``): a simulation ends at the first
+* **Single expansion** (default, ``expansion="single"``): a simulation ends at the first
   node it creates and is valued there by ``model.leaf_value``, as in MCTS; so every node is
   valued by the heuristic rather than by one random continuation, and the tree grows by at
   most one node per simulation and iteration. The depth schedule still caps the depth.
-  ``single_expansion=False`` runs every simulation to the depth limit, creating a node per
+  ``expansion="paper"`` runs every simulation to the depth limit, creating a node per
   level, as the official VOPP code does. On Tiger (leaf 0) the official scheme's values
   collapse with depth (-32 after 20 iterations against +7.9; exact 20-step value about 12).
 * **Terminal outcomes** count in ``N(b, a)`` (and their reward in ``R_sum``) with zero future
@@ -106,10 +106,11 @@ class VOPPConfig:
         time_budget: seconds of wall clock per call (None: no limit; at most
             :data:`~torchrl_voila.envs.validation.MAX_TIME_BUDGET`).
         target_iterations: under a time budget, iterations are sized so that about this many
-            fit in it (default 1: no iteration is planned to outlast the budget; more
-            iterations of fewer simulations rank the root actions on fewer samples) (:class:`VOPPPlanner` measures the seconds per simulated step of its
+            fit in it (:class:`VOPPPlanner` measures the seconds per simulated step of its
             previous calls; ``num_simulations`` is the most an iteration gets): a budget
-            too small for one full-size level is kept instead of overrun.
+            too small for one full-size level is kept instead of overrun. Default 1: no
+            iteration is planned to outlast the budget (more iterations of fewer
+            simulations rank the root actions on fewer samples).
         num_iterations: iteration cap (None: no cap). With neither limit, 1 s.
         max_depth: deepest search level (None: the model's ``max_episode_steps``).
         depth_alpha, depth_beta: iteration ``k`` searches to ``floor(beta * k**alpha) + 1``.
