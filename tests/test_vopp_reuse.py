@@ -7,7 +7,7 @@ from torchrl_voila.envs import make
 from torchrl_voila.envs.problems import Tiger
 from torchrl_voila.planners import VOPPPlanner, plan
 from torchrl_voila.planners.vopp.reuse import child_under, extract_subtrees
-from torchrl_voila.planners.vopp.tree import edge_segments
+from torchrl_voila.planners.vopp.tree import edge_segments, find_children
 from test_vopp_planner import CoinChain, check_tree_invariants
 from test_vopp_widening import GaussianTiger
 
@@ -31,20 +31,14 @@ def descendants(tree, root):
 
 
 def child_under_node(tree, model, node, action, observation):
-    """The child (node, action, observation) found through the public pieces, by a scan."""
+    """The child (node, action, observation): the edge found by scanning the node's block,
+    the child by its key in the tree's own lookup (dense table or hash)."""
     _, _, _, edges = edge_segments(tree, torch.tensor([node]))
     edge = [int(e) for e in edges if int(tree.edge_action[e]) == action]
     if not edge:
         return torch.tensor([-1])
-    key = edge[0] * tree.observation_base + int(model._observation_key(observation))
-    for candidate in range(tree.num_roots, tree.num_nodes):
-        if int(tree.node_parent_edge[candidate]) == edge[0]:
-            if tree.dense_children:
-                found = int(tree.edge_children[edge[0], key % tree.observation_base]) - 1
-                return torch.tensor([found])
-            from torchrl_voila.planners.vopp.tree import find_children
-            return find_children(tree, torch.tensor([key]))
-    return torch.tensor([-1])
+    key = edge[0] * tree.observation_base + model._observation_key(observation).long()
+    return find_children(tree, key)
 
 
 def grown_tree(model, iterations=6, sims=300, seed=0):
