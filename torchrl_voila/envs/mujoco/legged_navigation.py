@@ -297,22 +297,10 @@ class LeggedNavigation(RobotProblem):
 
     def _initial_belief(self, n, task, generator):
         dev = self.device
-        x_lo, x_hi, y_lo, y_hi = self.start_region
-        xy = torch.empty(n, 2, device=dev)
-        todo = torch.ones(n, dtype=torch.bool, device=dev)
         configs = torch.tensor(self.wall_configs, device=dev)
         config = configs[torch.randint(len(configs), (n,), generator=generator, device=dev)]
-        # Redraw the starts that touch something (only a wide, data-collection region has any);
-        # a fixed number of rounds keeps the draw count, hence the stream, deterministic.
-        for _ in range(64):
-            fresh = torch.stack([self._uniform(n, x_lo, x_hi, generator, dev), self._uniform(n, y_lo, y_hi, generator, dev)], -1)
-            xy = torch.where(todo.unsqueeze(-1), fresh, xy)
-            rects = torch.cat([self.static_rectangles.expand(n, -1, -1), self.wall_rectangles[config]], 1)
-            todo = disc_hits_rectangles(xy, self.robot.radius, rects, margin=0.1) | self._in_goal(xy)
-            if not todo.any():
-                break
-        if todo.any():
-            raise RuntimeError(f"{self.name}: start_region {self.start_region} has no free place for the robot")
+        rects = torch.cat([self.static_rectangles.expand(n, -1, -1), self.wall_rectangles[config]], 1)
+        xy = self._free_starts(n, rects, 0.1, self._in_goal, generator)
         if self.initial_yaw is None:
             yaw = self._uniform(n, -math.pi, math.pi, generator, dev)
         else:

@@ -24,6 +24,7 @@ from torchrl.data import Categorical, Composite
 
 from torchrl_voila.envs.model import POMDPModel
 from torchrl_voila.envs.mujoco.commands import COMMAND_NAMES, CommandSet
+from torchrl_voila.envs.mujoco.geometry import disc_hits_rectangles
 from torchrl_voila.envs.mujoco.robots import PREFIX, Robot, make_robot
 from torchrl_voila.envs.mujoco.sensors import ROBOT_GEOM_GROUP
 from torchrl_voila.envs.mujoco.simulator import BatchSimulator
@@ -177,3 +178,24 @@ class RobotProblem(POMDPModel):
     @staticmethod
     def _uniform(n, low, high, generator, device) -> torch.Tensor:
         return low + (high - low) * torch.rand(n, generator=generator, device=device)
+
+    def _free_starts(self, n, rectangles, margin, excluded, generator) -> torch.Tensor:
+        """``n`` start positions ``[n, 2]`` uniform over ``start_region`` whose footprint is
+        ``margin`` clear of ``rectangles`` (``[n, R, 4]``) and where ``excluded(xy)`` is False.
+
+        Starts that fail are redrawn (only a wide, data-collection region has any); a fixed
+        number of rounds keeps the draw count, hence the random stream, deterministic.
+        """
+        dev = self.device
+        x_lo, x_hi, y_lo, y_hi = self.start_region
+        xy = torch.empty(n, 2, device=dev)
+        todo = torch.ones(n, dtype=torch.bool, device=dev)
+        for _ in range(64):
+            fresh = torch.stack([self._uniform(n, x_lo, x_hi, generator, dev), self._uniform(n, y_lo, y_hi, generator, dev)], -1)
+            xy = torch.where(todo.unsqueeze(-1), fresh, xy)
+            todo = disc_hits_rectangles(xy, self.robot.radius, rectangles, margin=margin) | excluded(xy)
+            if not todo.any():
+                break
+        if todo.any():
+            raise RuntimeError(f"{self.name}: start_region {self.start_region} has no free place for the robot")
+        return xy

@@ -224,22 +224,11 @@ class TargetFinding(RobotProblem):
         boxes = low + (high - low) * torch.rand(n, 2, 2, generator=generator, device=dev)
         hidden_behind = torch.randint(2, (n,), generator=generator, device=dev)
         target = boxes[torch.arange(n, device=dev), hidden_behind] + torch.tensor([TARGET_OFFSET, 0.0], device=dev)
-        x_lo, x_hi, y_lo, y_hi = self.start_region
-        xy = torch.empty(n, 2, device=dev)
-        todo = torch.ones(n, dtype=torch.bool, device=dev)
         movable = torch.cat([boxes, self.box_half.expand(n, 2, 2)], dim=-1)
         rectangles = torch.cat([self.static_rectangles.expand(n, -1, -1), movable], dim=1)
-        # Redraw starts that touch something or the target (only a wide start region has any);
-        # a fixed number of rounds keeps the stream deterministic.
-        for _ in range(64):
-            fresh = torch.stack([self._uniform(n, x_lo, x_hi, generator, dev), self._uniform(n, y_lo, y_hi, generator, dev)], -1)
-            xy = torch.where(todo.unsqueeze(-1), fresh, xy)
-            near_target = (xy - target).norm(dim=-1) <= self.reach_radius + 0.1
-            todo = disc_hits_rectangles(xy, self.robot.radius, rectangles, margin=0.05) | near_target
-            if not todo.any():
-                break
-        if todo.any():
-            raise RuntimeError(f"{self.name}: start_region {self.start_region} has no free place for the robot")
+        # Starts must also keep clear of the target.
+        near_target = lambda xy: (xy - target).norm(dim=-1) <= self.reach_radius + 0.1  # noqa: E731
+        xy = self._free_starts(n, rectangles, 0.05, near_target, generator)
         yaw = self._uniform(n, *self.initial_yaw_range, generator, dev)
         state = self.robot.initial_state(xy, yaw)
         state["box_positions"] = boxes
