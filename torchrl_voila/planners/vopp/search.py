@@ -176,11 +176,12 @@ def allocate_root_actions(
     mixed = policy.double() * (1.0 - uniform_share) + uniform_share / num_actions
     cumulative = torch.cumsum(mixed / mixed.sum(1, keepdim=True), 1) * num_sims
     offset = torch.rand(num_roots, 1, dtype=cumulative.dtype, device=device, generator=generator)
-    edges = torch.floor(cumulative + offset).long().clamp_(max=num_sims)
-    edges[:, -1] = num_sims  # guard round-off: every root gets exactly num_sims
-    counts = torch.diff(edges, dim=1, prepend=torch.floor(offset).long().expand(num_roots, 1))
-    counts = counts.clamp_(min=0)
-    counts[:, -1] += num_sims - counts.sum(1)
+    # Points offset + k (k < num_sims) in each action's slice of [0, num_sims): the boundaries
+    # are monotone, start at floor(offset) = 0 and end at num_sims, so the counts are >= 0 and
+    # add up to num_sims.
+    boundaries = torch.floor(cumulative + offset).long().clamp_(max=num_sims)
+    boundaries[:, -1] = num_sims  # round-off in the last cumulative sum
+    counts = torch.diff(boundaries, dim=1, prepend=boundaries.new_zeros(num_roots, 1))
     flat_counts = counts.reshape(-1)
     action = torch.arange(num_actions, device=device).repeat(num_roots)
     action = torch.repeat_interleave(action, flat_counts, output_size=num_roots * num_sims)
