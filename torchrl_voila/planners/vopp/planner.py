@@ -557,7 +557,7 @@ class VOPPPlanner(BeliefPolicy):
     def _kept_subtree(self, belief, tensordict) -> VOPPTree | None:
         """The last tree's subtree under the executed action and the new observation, rows
         at an episode start getting a fresh root; None without a tree to reuse."""
-        tree, previous = getattr(self, "_reuse_tree", None), self._previous_action
+        tree, previous = self._reuse_tree, self._previous_action
         if tree is None or previous is None or tree.num_roots != belief.batch_size[0]:
             return None
         observation = tensordict.get(self.observation_key).to(self.device)
