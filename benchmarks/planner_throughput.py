@@ -8,7 +8,10 @@ as Navigation's BFS are not steps and are not counted), so both planners are mea
 same way. The figure is the ratio: steps/s of each planner over POMCP's on the CPU, for the
 same problem (absolute numbers on a shared machine are noisy; the ratio is measured side by
 side). For VOPP it also prints its efficiency: simulated steps/s over the steps/s of bare
-batched ``model._step`` calls at VOPP's batch (its ``num_simulations``), in the same run.
+batched ``model._step`` calls at VOPP's batch (its ``num_simulations``), in the same run, and
+its host synchronisations per search level (calls that would stall a GPU: ``nonzero``,
+``unique``, ``bool(t)``, ...; :class:`~torchrl_voila.planners.vopp.host_syncs.HostSyncCounter`),
+counted in one extra, untimed call.
 
 Usage::
 
@@ -74,13 +77,25 @@ def measure(planner_name, model, counter, beliefs, budget, planner_kwargs) -> di
             simulations += int(info["num_simulations"].sum())
         elif "num_iterations" in info and hasattr(planner, "config"):  # VOPP: iterations x batch
             simulations += int(info["num_iterations"].sum()) * planner.config.num_simulations
+    result = {"host_syncs_per_level": host_syncs_per_level(planner, beliefs[0])} if "num_levels" in info else {}
     return {
+        **result,
         "steps": counter.steps,
         "seconds": elapsed,
         "steps_per_second": counter.steps / elapsed,
         "simulations_per_second": simulations / elapsed,
         "ms_per_call": 1000 * elapsed / len(beliefs),
     }
+
+
+def host_syncs_per_level(planner, belief) -> float:
+    """Host synchronisations per search level of one (untimed) VOPP call from ``belief``."""
+    from torchrl_voila.planners.vopp.host_syncs import HostSyncCounter
+
+    empty = TensorDict({}, batch_size=[1], device=belief.device)
+    with HostSyncCounter() as syncs:
+        _, info = planner.act(belief, empty)
+    return syncs.count / max(int(info["num_levels"][0]), 1)
 
 
 def raw_step_rate(model, belief, batch: int, repeats: int = 20) -> float:
@@ -160,14 +175,17 @@ def main(argv=None) -> int:
 
     print(f"\nSimulated steps per second, {args.budget:g} s per call, {args.repeats} beliefs of "
           f"{args.num_particles} particles, torch threads {torch.get_num_threads()}\n")
-    print("| problem | device | planner | steps/s | simulations/s | ms/call | x POMCP (cpu) | / raw model.step |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| problem | device | planner | steps/s | simulations/s | ms/call | x POMCP (cpu) | / raw model.step "
+          "| host syncs / level |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for row in rows:
         ratio = row["ratio_to_pomcp_cpu"]
         raw = row.get("ratio_to_raw_step")
+        syncs = row.get("host_syncs_per_level")
         print(f"| {row['model']} | {row['device']} | {row['planner']} | {row['steps_per_second']:,.0f} | "
               f"{row['simulations_per_second']:,.0f} | {row['ms_per_call']:.1f} | "
-              f"{'-' if ratio is None else f'{ratio:,.1f}'} | {'-' if raw is None else f'{raw:.2f}'} |")
+              f"{'-' if ratio is None else f'{ratio:,.1f}'} | {'-' if raw is None else f'{raw:.2f}'} | "
+              f"{'-' if syncs is None else f'{syncs:.1f}'} |")
     if args.json:
         from torchrl_voila.data.atomic import atomic_write_json
 

@@ -459,3 +459,29 @@ def test_mean_backup_passes_up_the_visit_weighted_mean():
         assert passed_up <= float(q.max()) + 1e-9 and passed_up <= float(tree.node_value[node]) + 1e-9
         checked += 1
     assert checked > 0
+
+
+def test_num_levels_counts_every_search_level():
+    model = Tiger(seed=0)
+    belief = model.initial_belief(500).unsqueeze(0)
+    # Depth schedule floor(k) + 1 for k = 0, 1, 2: at most 1 + 2 + 3 levels, and every
+    # iteration runs its first level.
+    _, info = plan(model, belief, num_iterations=3, num_simulations=200, expansion="paper", max_depth=10)
+    levels = int(info["num_levels"])
+    assert 3 <= levels <= 6
+    assert int(info["num_simulated_steps"]) <= levels * 200
+
+
+def test_host_syncs_per_level_stay_bounded():
+    # A regression bound on the calls that would stall a GPU (nonzero, unique, bool(t), int(t),
+    # .item(), ...): 21 per level on Navigation when this test was written.
+    from torchrl_voila.envs import make_model
+    from torchrl_voila.planners.vopp.host_syncs import HostSyncCounter
+
+    model = make_model("navigation", seed=0)
+    belief = model.initial_belief(1000, generator=torch.Generator().manual_seed(0)).unsqueeze(0)
+    with HostSyncCounter() as syncs:
+        _, info = plan(model, belief, num_iterations=6, num_simulations=300)
+    levels = int(info["num_levels"])
+    assert levels >= 6
+    assert syncs.count / levels <= 24, dict(syncs.by_kind)

@@ -51,8 +51,10 @@ Decisions (architecture.md 3.4 asks for them to be written down):
   visited root action the lowest action id is returned.
 * **Time budget**: wall clock (``torch.cuda.synchronize`` on CUDA), checked between levels;
   the iteration in progress is cut at a level boundary (its simulations stop as at the depth
-  limit) early enough for its backup (the last backup's duration is kept in reserve), so a
-  call overruns by about one level at most.
+  limit) early enough for its backup (the last backup's duration is kept in reserve). A new
+  iteration starts only if its first level (which always runs) and a backup fit, at the
+  last iteration's first-level time; the very first iteration always runs, sized to the
+  budget from the previous call's cost per step (``target_iterations``).
 * The model is called through its flat hooks (``_step``, ``_observation_key``,
   ``_leaf_value``, ``_observation_log_prob``): the batches are flat and trusted, and the
   public wrappers' reshapes and checks cost as much as a small model step. Planning runs in
@@ -84,7 +86,7 @@ __all__ = [
 
 #: Diagnostics written by :class:`VOPPPlanner` (each ``[B]``).
 DIAGNOSTIC_KEYS = (
-    "root_value", "num_iterations", "num_simulated_steps", "tree_size", "search_depth",
+    "root_value", "num_iterations", "num_levels", "num_simulated_steps", "tree_size", "search_depth",
     "planning_time", "tree_full",
 )
 
@@ -342,7 +344,9 @@ def plan(
 
     Returns:
         ``(action int64[B], diagnostics)`` with ``[B]`` tensors: ``root_value`` (``V(root)``),
-        ``num_iterations``, ``num_simulated_steps``, ``tree_size`` (nodes), ``search_depth``
+        ``num_iterations``, ``num_levels`` (search levels run, over all iterations: the unit
+        of :class:`~torchrl_voila.planners.vopp.host_syncs.HostSyncCounter` budgets),
+        ``num_simulated_steps``, ``tree_size`` (nodes), ``search_depth``
         (deepest node), ``planning_time`` (seconds), ``tree_full``; then the tree if asked.
 
     Examples:
@@ -382,6 +386,11 @@ def iteration_size(config: VOPPConfig, time_budget: float | None, step_seconds: 
     return max(min(num_sims, max(num_actions, 64)), min(num_sims, affordable))
 
 
+def _first_capacity(count: int) -> int:
+    """The power of two (at least 1,024) that holds ``count`` items."""
+    return max(1024, 1 << max(count - 1, 0).bit_length())
+
+
 def _plan(model, belief, config, generator, step_seconds=None, tree=None):
     if belief.batch_dims == 1:
         belief = belief.unsqueeze(0)
@@ -410,10 +419,14 @@ def _plan(model, belief, config, generator, step_seconds=None, tree=None):
     start = time.perf_counter()
     deadline = start + time_budget if time_budget is not None else None
     iteration = 0
+    num_sims = iteration_size(config, time_budget if num_iterations is None else None, step_seconds, model.num_actions)
     if tree is None:
         tree = empty_tree(
             num_roots, model.num_actions, observation_base=base, eta=config.eta,
-            initial_nodes=config.initial_nodes, initial_edges=config.initial_edges,
+            # Sized to the first iteration (it creates at most one node per simulation), so
+            # that a small budget does not pay for zero-filling a large tree; it grows by doubling.
+            initial_nodes=min(config.initial_nodes, _first_capacity(num_roots * (num_sims + 1))),
+            initial_edges=min(config.initial_edges, _first_capacity(num_roots * min(num_sims, 2 * model.num_actions))),
             max_nodes=config.max_nodes, max_edges=config.max_edges, device=device, dtype=config.dtype,
             observation_shape=tuple(model.observation_spec.shape) if widening else None,
             observation_dtype=model.observation_spec.dtype if widening else torch.float32,
@@ -426,12 +439,12 @@ def _plan(model, belief, config, generator, step_seconds=None, tree=None):
                 f"widening {widening})")
         # A kept subtree is already this deep: the depth schedule goes on from there.
         iteration = int(tree.node_depth[: tree.num_nodes].max())
-    num_sims = iteration_size(config, time_budget if num_iterations is None else None, step_seconds, model.num_actions)
     sim_root = torch.arange(num_roots, device=device).repeat_interleave(num_sims)
     # Flat particle ids row * P + particle: one index_select per state leaf per iteration.
     row_offset = (torch.arange(num_roots, device=device) * num_particles).unsqueeze(1)
     particles_flat = belief.get("state").reshape(num_roots * num_particles)
     num_steps = torch.zeros(num_roots, dtype=torch.long, device=device)
+    num_levels = 0
     first_iteration = iteration
     backup_seconds = 0.0  # the last backup's duration: the search stops early enough for one
     while True:
@@ -460,13 +473,16 @@ def _plan(model, belief, config, generator, step_seconds=None, tree=None):
             synchronize()
         backup_seconds = time.perf_counter() - backup_start
         num_steps += record.num_steps
+        num_levels += record.depth_reached
         iteration += 1
         if num_iterations is not None and iteration - first_iteration >= num_iterations:
             break
         if deadline is not None:
             if synchronize is not None:
                 synchronize()
-            if time.perf_counter() >= deadline:
+            # The next iteration's first level always runs (a level is never cut): start it
+            # only if it and a backup fit, so that a small budget is not overrun by a level.
+            if time.perf_counter() + record.first_level_seconds + backup_seconds >= deadline:
                 break
     action = select_root_action(tree, config.final_action, discount=float(model.discount),
                                 visit_floor=config.final_visit_floor)
@@ -483,6 +499,7 @@ def _plan(model, belief, config, generator, step_seconds=None, tree=None):
     info = {
         "root_value": tree.node_value[:num_roots].float(),
         "num_iterations": torch.full((num_roots,), iteration - first_iteration, dtype=torch.long, device=device),
+        "num_levels": torch.full((num_roots,), num_levels, dtype=torch.long, device=device),
         "num_simulated_steps": num_steps,
         "tree_size": tree_size,
         "search_depth": search_depth,

@@ -52,13 +52,16 @@ class SearchRecord:
     """What one forward search touched, for the backup and the diagnostics.
 
     ``touched[d]`` holds the distinct nodes of depth ``d`` that simulations stood on (roots
-    first); ``num_steps[b]`` counts the model steps simulated for root ``b``.
+    first); ``num_steps[b]`` counts the model steps simulated for root ``b``;
+    ``first_level_seconds`` is the wall time of the first level (measured only under a
+    deadline: the planner does not start an iteration whose first level would overrun).
     """
 
     touched: list[torch.Tensor] = field(default_factory=list)
     num_steps: torch.Tensor | None = None
     depth_reached: int = 0
     cut_by_deadline: bool = False
+    first_level_seconds: float = 0.0
 
 
 def sample_actions(
@@ -277,11 +280,15 @@ def simulate(
     ones = torch.ones(sim_root.numel(), dtype=real, device=device)
     record.touched.append(nodes)
     level = 0
+    started = time.perf_counter() if deadline is not None else 0.0
     while level < depth and group.numel():
         if deadline is not None and level > 0:
             if synchronize is not None:
                 synchronize()
-            if time.perf_counter() >= deadline:
+            now = time.perf_counter()
+            if level == 1:
+                record.first_level_seconds = now - started
+            if now >= deadline:
                 record.cut_by_deadline = True
                 break
         num_sims = group.numel()
@@ -400,6 +407,10 @@ def simulate(
         state = next_state if rows is None else take_rows(next_state, rows)
         nodes, group = child, inverse
     record.depth_reached = level
+    if deadline is not None and level == 1:  # the search stopped after its first level
+        if synchronize is not None:
+            synchronize()
+        record.first_level_seconds = time.perf_counter() - started
     if group.numel():  # the frontier (depth limit or deadline): leaf values, eq. (4)'s tail
         _add_leaf_values(tree, model, nodes.index_select(0, group), state, level, generator)
     return record
