@@ -13,7 +13,7 @@ import time
 
 __all__ = ["configure", "run"]
 
-DEFAULT_ITERATIONS = 10
+DEFAULT_ITERATIONS = 3
 
 
 def configure(parser: argparse.ArgumentParser) -> None:

@@ -218,7 +218,18 @@ _DEVICE_SETTINGS = {
     # with 1,000 simulations per iteration against 9.9 (500) and 4.2 (2,000), 4 episodes each;
     # MARS(20, 20) at 1 s/step 39 (1,000, 2 episodes), 49 (2,000, 5), 34 (3,000, 3), 56 (4,000, 2);
     # seeds 0-3 with 2 workers: 43.6 +- 6.8 (2,000) against 47.8 +- 11.1 (4,000).
-    "cpu": {"default": dict(num_simulations=1000, num_particles=20_000), "MARS": dict(num_simulations=4000)},
+    # Navigation (docs/results.md, 50 episodes per cell, seeds 0-49): the paper's settings
+    # (soft backup, depth k + 1, 1,000 simulations) fell with the budget, 10.8 / 10.1 / 9.5 at
+    # 0.01 / 0.1 / 1 s; these score 12.1 / 11.7 / 11.7, level with greedy's 12.5 ± 0.9
+    # (paired -0.5 ± 1.1 to -0.8 ± 1.1). An iteration of 12,000 costs little more than one of
+    # 1,000 (the per-level overhead dominates), and the uniform root share with common
+    # particles makes the first iteration a paired one-step comparison of the actions.
+    "cpu": {
+        "default": dict(num_simulations=1000, num_particles=20_000),
+        "MARS": dict(num_simulations=4000),
+        "Navigation": dict(num_simulations=12_000, value_backup="mean", depth_alpha=0.5, common_particles=True,
+                           root_uniform_share=1.0, final_action="q"),
+    },
     "cuda": {
         "default": dict(num_simulations=30_000, num_particles=100_000),
         "Navigation": dict(num_simulations=50_000, num_particles=300_000),
