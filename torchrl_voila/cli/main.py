@@ -24,6 +24,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("torchrl_voila.cli.bench", "planner x problem x budget benchmark (Table I protocol)"),
     "collect": ("torchrl_voila.cli.collect", "collect offline random-policy transitions into a replay buffer"),
     "train": ("torchrl_voila.cli.train", "train VOiLA models (diffusion -> distill -> likelihood)"),
+    "train-rl": ("torchrl_voila.cli.train_rl", "train recurrent SAC, the RL baseline (voila bench --planner rsac)"),
     "eval": ("torchrl_voila.cli.eval", "evaluate VOPP with a learned model in the real env"),
 }
 

@@ -63,6 +63,7 @@ PLANNERS: dict[str, PlannerEntry] = {
     "pomcp": PlannerEntry("torchrl_voila.planners:POMCPPlanner"),
     "random": PlannerEntry("torchrl_voila.planners:RandomPlanner", uses_budget=False),
     "greedy": PlannerEntry("torchrl_voila.planners:GreedyPlanner", uses_budget=False),
+    "rsac": PlannerEntry("torchrl_voila.rl:RSACPlanner", uses_budget=False),
 }
 
 
@@ -119,7 +120,7 @@ def build_planner(planner: str | Callable, model, *, seed: int = 0, **planner_kw
         >>> build_planner("nope", make_model("tiger"))
         Traceback (most recent call last):
         ...
-        KeyError: "unknown planner 'nope'; known planners: greedy, pomcp, random, vopp"
+        KeyError: "unknown planner 'nope'; known planners: greedy, pomcp, random, rsac, vopp"
     """
     if isinstance(planner, str):
         cls = resolve_planner(planner)

@@ -1,0 +1,189 @@
+"""Recurrent SAC: the loss on slices, hidden-state resets, the bench adapter, resume and bad run folders."""
+import json
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
+from torchrl.modules import set_recurrent_mode
+
+from torchrl_voila.envs import make, make_model
+from torchrl_voila.io import CheckpointError
+from torchrl_voila.rl import RSACConfig, RSACPlanner, make_networks
+from torchrl_voila.rl.env import make_training_env
+from torchrl_voila.rl.loss import make_loss, slice_loss
+from torchrl_voila.rl.networks import ACTOR_STATE_KEYS
+from torchrl_voila.trainers.evaluation import evaluate
+from torchrl_voila.trainers.rsac import RunMismatchError, train_rsac
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+TINY = RSACConfig(hidden_dim=8, mlp_cells=8, num_envs=2, slice_len=4, batch_size=16, learning_starts=8,
+                  updates_per_frame=0.1, eval_every=20, eval_episodes=4)
+TIGER10 = {"max_episode_steps": 10}
+
+
+def _filled_buffer(config, frames=40):
+    model = make_model("tiger", **TIGER10)
+    nets = make_networks(model.observation_spec, model.action_spec, config)
+    env = make_training_env("tiger", nets, config, problem_kwargs=TIGER10, seed=0)
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(1000), batch_size=config.batch_size,
+                                    sampler=SliceSampler(slice_len=config.slice_len, strict_length=False,
+                                                         end_keys=[("next", "done"), ("next", "truncated")]))
+    collector = Collector(env, nets.actor, frames_per_batch=20, total_frames=frames, reset_at_each_iter=True,
+                          set_truncated=True)
+    for batch in collector:
+        buffer.extend(batch.reshape(-1))
+    collector.shutdown()
+    return model, nets, buffer
+
+
+def test_loss_runs_on_a_batch_of_slices_and_trains_every_network():
+    torch.manual_seed(0)
+    model, nets, buffer = _filled_buffer(TINY)
+    loss, updater = make_loss(nets, model.num_actions, model.discount, TINY)
+    batch = buffer.sample()
+    assert batch.batch_size == torch.Size([16])
+    assert int(batch["is_init"].sum()) >= 4  # every slice's first step is marked
+    out = slice_loss(loss, batch)
+    total = out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]
+    assert all(torch.isfinite(out[k]) for k in ("loss_actor", "loss_qvalue", "loss_alpha"))
+    total.backward()
+    actor_grads = [p.grad for p in nets.actor.parameters()]
+    assert all(g is not None and torch.isfinite(g).all() for g in actor_grads)
+    assert any(g.abs().sum() > 0 for g in actor_grads)
+    critic = loss.qvalue_network_params.flatten_keys()
+    assert all(critic[k].grad is not None and critic[k].grad.abs().sum() > 0 for k in critic.keys() if "weight" in k)
+    before = loss.target_qvalue_network_params.clone()
+    torch.optim.Adam(loss.parameters(), lr=1e-2).step()
+    updater.step()
+    assert not (loss.target_qvalue_network_params == before).all()  # the soft update moved the targets
+
+
+def test_recurrent_mode_restarts_at_is_init_from_the_stored_state():
+    """In a slice, the LSTM restarts where is_init is set: the steps after it equal a run of that part alone."""
+    torch.manual_seed(0)
+    model = make_model("tiger")
+    nets = make_networks(model.observation_spec, model.action_spec, TINY)
+    steps = 6
+    td = TensorDict({
+        "observation": torch.randint(2, (1, steps)),
+        "last_action": torch.randint(-1, 3, (1, steps)),
+        "is_init": torch.tensor([[True, False, False, True, False, False]]).unsqueeze(-1),
+        ACTOR_STATE_KEYS[0]: torch.randn(1, steps, 1, 8),
+        ACTOR_STATE_KEYS[1]: torch.randn(1, steps, 1, 8),
+    }, [1, steps])
+    with set_recurrent_mode(True), torch.no_grad():
+        whole = nets.actor(td.clone())["logits"]
+        tail = nets.actor(td[:, 3:].clone())["logits"]
+        head = nets.actor(td[:, :3].clone())["logits"]
+    torch.testing.assert_close(whole[:, 3:], tail, rtol=0, atol=1e-6)
+    torch.testing.assert_close(whole[:, :3], head, rtol=0, atol=1e-6)
+    # without the mark at step 3 the history flows on, and the outputs differ
+    td["is_init"][0, 3] = False
+    with set_recurrent_mode(True), torch.no_grad():
+        flowing = nets.actor(td.clone())["logits"]
+    assert not torch.allclose(flowing[:, 3:], tail)
+
+
+def test_collected_hidden_state_is_zero_at_every_episode_start():
+    torch.manual_seed(0)
+    _, _, buffer = _filled_buffer(TINY)
+    data = buffer.storage[:]
+    starts = data["is_init"].squeeze(-1)
+    assert starts.sum() >= 4
+    assert (data[ACTOR_STATE_KEYS[0]][starts] == 0).all()
+    assert (data[ACTOR_STATE_KEYS[0]][~starts].abs().sum(-1) > 0).all()
+    assert (data["last_action"][starts] == -1).all()
+    # within an episode, last_action is the previous step's action
+    inner = ~starts[1:]
+    assert (data["last_action"][1:][inner] == data["action"][:-1][inner]).all()
+
+
+def test_policy_keeps_memory_across_calls_and_resets_at_is_init():
+    torch.manual_seed(0)
+    model = make_model("tiger")
+    nets = make_networks(model.observation_spec, model.action_spec, TINY)
+    policy = RSACPlanner(model, actor=nets.actor)
+    rollout = make("tiger", seed=0).rollout(6, policy=policy)
+    assert rollout["action"].shape == torch.Size([6])
+    remembered = policy.state[ACTOR_STATE_KEYS[0]].clone()
+    assert remembered.abs().sum() > 0
+    start = TensorDict({"observation": torch.tensor(1), "is_init": torch.tensor([True])}, [])
+    policy(start.clone())
+    after_reset = policy.state[ACTOR_STATE_KEYS[0]].clone()
+    fresh = RSACPlanner(model, actor=nets.actor)
+    fresh(start.clone())
+    torch.testing.assert_close(after_reset, fresh.state[ACTOR_STATE_KEYS[0]], rtol=0, atol=0)
+    assert int(policy.state["last_action"]) == int(fresh.state["last_action"])
+
+
+def test_resume_reproduces_the_uninterrupted_run_bit_for_bit(tmp_path):
+    config = RSACConfig(**{**TINY.__dict__, "eval_every": 20})  # a checkpoint after every 20-frame batch
+    straight = train_rsac("tiger", tmp_path / "straight", frames=60, problem_kwargs=TIGER10, config=config,
+                          progress=False, verbose=False, logger="none")
+    train_rsac("tiger", tmp_path / "split", frames=20, problem_kwargs=TIGER10, config=config, progress=False,
+               verbose=False, logger="none")
+    resumed = train_rsac("tiger", tmp_path / "split", frames=60, problem_kwargs=TIGER10, config=config,
+                         progress=False, verbose=False, logger="none")
+    assert straight["updates"] == resumed["updates"] == 6
+    a = torch.load(tmp_path / "straight" / "checkpoints" / "rsac.pt", weights_only=True)["state"]
+    b = torch.load(tmp_path / "split" / "checkpoints" / "rsac.pt", weights_only=True)["state"]
+    for part in ("actor", "loss"):
+        assert a[part].keys() == b[part].keys()
+        for key in a[part]:
+            assert torch.equal(a[part][key], b[part][key]), f"{part}.{key} differs after resuming"
+    assert straight["evaluations"][-1]["mean_return"] == resumed["evaluations"][-1]["mean_return"]
+
+
+def test_trained_run_goes_through_the_bench_harness(tmp_path):
+    train_rsac("tiger", tmp_path / "run", frames=20, problem_kwargs=TIGER10, config=TINY, progress=False,
+               verbose=False, logger="csv")
+    assert (tmp_path / "run" / "logs").is_dir()
+    kwargs = {"planner_kwargs": {"run": str(tmp_path / "run")}, "problem_kwargs": TIGER10, "episodes": 3,
+              "progress": False}
+    first, again = evaluate("tiger", "rsac", **kwargs), evaluate("tiger", "rsac", **kwargs)
+    assert [r.seed for r in first] == [0, 1, 2]
+    assert [r.num_steps for r in first] == [10, 10, 10]
+    assert [r.discounted_return for r in first] == [r.discounted_return for r in again]
+
+
+def test_bad_run_folders_give_clear_errors(tmp_path):
+    model = make_model("tiger")
+    with pytest.raises(CheckpointError, match="not a recurrent-SAC run folder .*voila train-rl"):
+        RSACPlanner(model, run=tmp_path)
+    with pytest.raises(CheckpointError, match="does not exist"):
+        RSACPlanner(model, run=tmp_path / "missing")
+    voila_run = tmp_path / "voila"
+    voila_run.mkdir()
+    (voila_run / "config.json").write_text(json.dumps({"problem": "tiger", "data_dir": "x"}))
+    with pytest.raises(RunMismatchError, match="not a recurrent-SAC run folder"):
+        train_rsac("tiger", voila_run, frames=20, config=TINY, progress=False, verbose=False, logger="none")
+    run = tmp_path / "run"
+    train_rsac("tiger", run, frames=20, problem_kwargs=TIGER10, config=TINY, progress=False, verbose=False,
+               logger="none")
+    with pytest.raises(RunMismatchError, match="problem tiger .* now rocksample"):
+        train_rsac("rocksample", run, frames=40, config=TINY, progress=False, verbose=False, logger="none")
+    with pytest.raises(RunMismatchError, match="hidden_dim=8, now hidden_dim=16"):
+        train_rsac("tiger", run, frames=40, problem_kwargs=TIGER10, config=RSACConfig(**{**TINY.__dict__,
+                   "hidden_dim": 16}), progress=False, verbose=False, logger="none")
+    with pytest.raises(ValueError, match="trained on Tiger, not on RockSample"):
+        RSACPlanner(make_model("rocksample"), run=run)
+    checkpoint = run / "checkpoints" / "rsac.pt"
+    checkpoint.write_bytes(checkpoint.read_bytes()[:100])
+    with pytest.raises(CheckpointError, match="corrupt or truncated"):
+        RSACPlanner(model, run=run)
+
+
+def test_cli_train_rl_errors_name_the_flag(tmp_path, capsys):
+    from torchrl_voila.cli.main import main
+
+    assert main(["train-rl", "--problem", "tiger", "--frames", "0", "--out", str(tmp_path / "r")]) == 2
+    assert "--frames must be >= 1" in capsys.readouterr().err
+    assert main(["train-rl", "--problem", "tiger", "--frames", "10", "--slice-len", "0",
+                 "--out", str(tmp_path / "r")]) == 2
+    assert "--slice-len must be a positive int" in capsys.readouterr().err
+    assert main(["train-rl", "--problem", "nope", "--frames", "10", "--out", str(tmp_path / "r")]) == 2
+    assert "unknown problem 'nope'" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
