@@ -127,8 +127,6 @@ def test_bad_inputs_give_clear_errors(model):
             LeggedNavigation(wall_config=config)
     with pytest.raises(ValueError, match="unknown robot"):
         LeggedNavigation(robot="wheelbarrow")
-    with pytest.raises(NotImplementedError, match="robot='base'"):
-        LeggedNavigation(robot="quadruped")
     bad = state.clone()
     bad["position"][0, 0] = math.nan
     with pytest.raises(POMDPInputError, match="'position' contains NaN"):

@@ -11,7 +11,9 @@ writes to ``--out``:
 * ``table.md``: the printed tables;
 * ``return_vs_budget.png``: the headline metric against the budget (log x), one line per
   planner with its confidence band. The headline is the success rate for
-  ``floor_positioning`` and the discounted return otherwise (``--metric`` overrides).
+  ``floor_positioning`` and the discounted return otherwise (``--metric`` overrides);
+* with ``--render`` (robot problems): ``episode_<planner>_<budget>s.png``, each cell's first
+  episode replayed and drawn (:mod:`torchrl_voila.cli.render`).
 
 Planners without a budget (``random``) run once and fill every budget column.
 
@@ -121,6 +123,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--out", default=None, help="output folder (default results/bench_<problem>_<time>)")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")
+    parser.add_argument("--render", action="store_true",
+                        help="robot problems: also write OUT/episode_<planner>_<budget>s.png, the first episode "
+                             "of each cell from above with its trajectory and camera frames or lidar scan")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -137,6 +142,10 @@ def run(args: argparse.Namespace) -> int:
     planner_kwargs = split_planner_kwargs(args.planner_kwargs, args.planner)
     # Fail before any episode: an unknown problem/planner or bad kwargs should cost nothing.
     model = build_model(args.problem, problem_kwargs, flag="--problem-kwargs")
+    if getattr(args, "render", False):
+        from torchrl_voila.cli.render import check_renderable
+
+        check_renderable(model, args.problem)
     for name in args.planner:
         build_policy(name, model, {**planner_kwargs[name], "time_budget": budgets[0]}, given=planner_kwargs[name])
 
@@ -199,6 +208,13 @@ def run(args: argparse.Namespace) -> int:
                 flush=True,
             )
             atomic_write_json(out / "results.json", report)
+            if getattr(args, "render", False):
+                from torchrl_voila.cli.render import render_first_episode
+
+                picture = render_first_episode(
+                    args.problem, problem_kwargs, name, kwargs, seed=args.seed, device=args.device,
+                    max_steps=args.max_steps, path=out / f"episode_{name}_{budget:g}s.png")
+                print(f"wrote {picture}", flush=True)
 
     tables = (
         f"{model.name}: discounted return (mean ± 95 % CI, {args.episodes} episodes per cell)\n\n"

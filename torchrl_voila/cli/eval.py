@@ -57,6 +57,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="keep the episodes already in --out (from an interrupted run of the same settings) "
                              "and play only the missing ones")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    parser.add_argument("--render", default=None, metavar="PNG",
+                        help="robot problems: also write the first episode (seed --seed) from above with its "
+                             "trajectory and camera frames or lidar scan to this PNG")
 
 
 def load_learned_model(path: str, problem: str, problem_kwargs: dict, device: str | None,
@@ -109,7 +112,12 @@ def run(args: argparse.Namespace) -> int:
     problem_kwargs = parse_problem_args(args.problem_arg)
     if args.problem is None and not args.problem_arg:
         problem_kwargs = dict(recorded.get("kwargs", {}))
-    build_model(problem, problem_kwargs, flag="--problem-arg")  # a bad argument fails here, named
+    problem_model = build_model(problem, problem_kwargs, flag="--problem-arg")  # a bad argument fails here, named
+    if getattr(args, "render", None):
+        from torchrl_voila.cli.render import check_renderable
+
+        check_renderable(problem_model, problem)
+        check_output_file(args.render, flag="--render")
 
     planner_kwargs = {"time_budget": check_budget("", args.budget, "--budget")}
     if args.num_simulations is not None:
@@ -166,6 +174,14 @@ def run(args: argparse.Namespace) -> int:
     )
     write(complete=True)
     print(f"results written to {out}")
+    if getattr(args, "render", None):
+        from torchrl_voila.cli.render import render_first_episode
+
+        picture = render_first_episode(
+            problem, problem_kwargs, "vopp", planner_kwargs, seed=args.seed, device=args.device, path=Path(args.render),
+            planner_model=functools.partial(load_learned_model, str(model_path), problem, problem_kwargs, args.device,
+                                            args.inference_options))
+        print(f"first episode drawn to {picture}")
     return 0
 
 

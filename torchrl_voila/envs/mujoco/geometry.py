@@ -21,6 +21,8 @@ __all__ = [
     "yaw_from_6d",
     "rotation_from_6d",
     "rotation_to_6d",
+    "quaternion_to_rotation",
+    "rotation_to_quaternion",
 ]
 
 
@@ -104,3 +106,52 @@ def rotation_from_6d(orientation: torch.Tensor) -> torch.Tensor:
 def rotation_to_6d(rotation: torch.Tensor) -> torch.Tensor:
     """The 6D orientation ``[..., 6]`` (first two columns) of rotation matrices ``[..., 3, 3]``."""
     return torch.cat([rotation[..., :, 0], rotation[..., :, 1]], dim=-1)
+
+
+def quaternion_to_rotation(quaternion: torch.Tensor) -> torch.Tensor:
+    """Rotation matrices ``[..., 3, 3]`` of unit quaternions ``[..., 4]`` in MuJoCo's order ``(w, x, y, z)``.
+
+    Examples:
+        >>> half = torch.tensor([[0.5 ** 0.5, 0.0, 0.0, 0.5 ** 0.5]])  # 90 degrees about z
+        >>> rotation_to_6d(quaternion_to_rotation(half)).round(decimals=4)
+        tensor([[ 0.,  1.,  0., -1.,  0.,  0.]])
+    """
+    w, x, y, z = quaternion.unbind(-1)
+    rows = [
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    ]
+    return torch.stack(rows, -1).reshape(*quaternion.shape[:-1], 3, 3)
+
+
+def rotation_to_quaternion(rotation: torch.Tensor) -> torch.Tensor:
+    """Unit quaternions ``[..., 4]`` ``(w, x, y, z)`` with ``w >= 0`` of rotation matrices ``[..., 3, 3]``.
+
+    Each matrix is read through the largest of ``1 + trace`` and ``1 +- 2 r_ii - trace`` (the
+    component that cannot be near zero), so the result is accurate for every rotation.
+
+    Examples:
+        >>> q = torch.tensor([[0.0, 1.0, 0.0, 0.0], [0.8, 0.0, 0.6, 0.0]])
+        >>> rotation_to_quaternion(quaternion_to_rotation(q))
+        tensor([[0.0000, 1.0000, 0.0000, 0.0000],
+                [0.8000, 0.0000, 0.6000, 0.0000]])
+    """
+    r = rotation
+    r00, r11, r22 = r[..., 0, 0], r[..., 1, 1], r[..., 2, 2]
+    # 4 * q_i^2 for (w, x, y, z): pick the largest to divide by.
+    squares = torch.stack([1 + r00 + r11 + r22, 1 + r00 - r11 - r22, 1 - r00 + r11 - r22, 1 - r00 - r11 + r22], -1)
+    d21, d02, d10 = r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0], r[..., 1, 0] - r[..., 0, 1]
+    s21, s02, s10 = r[..., 2, 1] + r[..., 1, 2], r[..., 0, 2] + r[..., 2, 0], r[..., 1, 0] + r[..., 0, 1]
+    # Row k: 4 * q_k * (w, x, y, z).
+    candidates = torch.stack([
+        torch.stack([squares[..., 0], d21, d02, d10], -1),
+        torch.stack([d21, squares[..., 1], s10, s02], -1),
+        torch.stack([d02, s10, squares[..., 2], s21], -1),
+        torch.stack([d10, s02, s21, squares[..., 3]], -1),
+    ], -2)
+    best = squares.argmax(-1)
+    picked = torch.gather(candidates, -2, best[..., None, None].expand(*best.shape, 1, 4)).squeeze(-2)
+    q = picked / (2 * squares.gather(-1, best[..., None]).clamp(min=1e-12).sqrt())
+    q = torch.where(q[..., :1] < 0, -q, q)
+    return torch.nn.functional.normalize(q, dim=-1)

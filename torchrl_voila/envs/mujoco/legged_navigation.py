@@ -19,8 +19,9 @@ cfg  wall A (x = -3)   wall B (x = 3)    route
 Chosen values (defaults; see :class:`LeggedNavigation`'s arguments):
 
 * Robot: footprint radius 0.4 m, camera 0.6 m above the ground looking ahead (90 degree
-  field of view), ``robot="base"`` (``"quadruped"`` is planned)
-  (:mod:`~torchrl_voila.envs.mujoco.robots`).
+  field of view), ``robot="base"`` (the floating base) or ``"quadruped"`` (dm-control's
+  quadruped scaled to the footprint, with a scripted trot)
+  (:mod:`~torchrl_voila.envs.mujoco.robots`, :mod:`~torchrl_voila.envs.mujoco.quadruped`).
 * Commands (:mod:`~torchrl_voila.envs.mujoco.commands`): forward 1.0 m/s, slow forward
   0.5 m/s, turns in place at 1.0 rad/s, arcs at 0.7 m/s and 0.6 rad/s; each tracked for
   ``decision_time = 0.5`` s. Actuation noise: ``N(0, 0.05^2)`` m/s forward, ``N(0, 0.03^2)``
@@ -153,7 +154,8 @@ class LeggedNavigation(RobotProblem):
     Args:
         wall_config: ``None`` (uniform over the five), one configuration, or several
             (:func:`parse_wall_configs`).
-        robot: ``"base"`` (the only one so far; ``"quadruped"`` is refused as not implemented).
+        robot: ``"base"`` (velocity-tracking floating base) or ``"quadruped"`` (dm-control's
+            quadruped walking a scripted trot; its joints join the state).
         start_region: ``(x_low, x_high, y_low, y_high)`` of the uniform start position.
         initial_yaw: the known start heading (rad), or ``None`` for a uniform heading (data).
         pixel_noise, likelihood_std: observation noise and the filter's likelihood width (grey levels).

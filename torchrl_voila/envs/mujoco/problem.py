@@ -37,7 +37,7 @@ class RobotProblem(POMDPModel):
     """Base class of the MuJoCo robot problems (see the module docstring).
 
     Args:
-        robot: a name of :func:`~torchrl_voila.envs.mujoco.robots.make_robot` (``"base"``).
+        robot: a name of :func:`~torchrl_voila.envs.mujoco.robots.make_robot` (``"base"``, ``"quadruped"``).
         robot_kwargs: the robot's geometry (footprint radius, sensor heights).
         commands: the six commands' speeds and decision time.
         actuation_noise: standard deviations of the noise added to a command's

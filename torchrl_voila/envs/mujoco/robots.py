@@ -13,8 +13,9 @@ tracked for a fixed time) is kept and the body under it is swapped.
   command's forward, lateral and yaw rate *in the body frame* (site transmission), so a
   command held for a decision is an open-loop control and :func:`mujoco.rollout` runs the
   decision in one call.
-* ``robot="quadruped"`` (the dm-control quadruped with a scripted gait, its joints in the
-  state) is not built yet: :func:`make_robot` refuses it with a clear error.
+* :class:`~torchrl_voila.envs.mujoco.quadruped.QuadrupedRobot` (``robot="quadruped"``):
+  dm-control's quadruped scaled to the footprint, walking a scripted trot with body-velocity
+  feedback; its 16 joint positions and velocities are in the state.
 
 State keys (per simulation, no batch dims), shared by every robot:
 
@@ -41,7 +42,7 @@ __all__ = ["Robot", "BaseRobot", "make_robot", "ROBOT_NAMES", "PREFIX"]
 
 #: Name prefix of everything a robot adds to a scene.
 PREFIX = "robot/"
-ROBOT_NAMES = ("base",)
+ROBOT_NAMES = ("base", "quadruped")
 
 
 class Robot(abc.ABC):
@@ -216,8 +217,8 @@ def make_robot(name: str, **kwargs) -> Robot:
     if name == "base":
         return BaseRobot(**kwargs)
     if name == "quadruped":
-        raise NotImplementedError(
-            "robot='quadruped' (the dm-control quadruped with a scripted gait) is not implemented yet; "
-            "use robot='base', the velocity-tracking floating base"
-        )
+        # Imported here: the quadruped module builds on this one.
+        from torchrl_voila.envs.mujoco.quadruped import QuadrupedRobot
+
+        return QuadrupedRobot(**kwargs)
     raise ValueError(f"unknown robot {name!r}; expected one of {ROBOT_NAMES}")

@@ -7,7 +7,8 @@ one of the boxes. It senses only a ring of 36 lidar ranges.
 Chosen values (defaults; see :class:`TargetFinding`'s arguments):
 
 * Robot: footprint radius 0.25 m (a Go2-sized body), lidar 0.25 m above the ground,
-  ``robot="base"`` (``"quadruped"`` is planned) (:mod:`~torchrl_voila.envs.mujoco.robots`).
+  ``robot="base"`` or ``"quadruped"`` (:mod:`~torchrl_voila.envs.mujoco.robots`,
+  :mod:`~torchrl_voila.envs.mujoco.quadruped`).
 * Commands: forward 0.5 m/s, slow forward 0.25 m/s, turns in place at 1.0 rad/s, arcs at
   0.35 m/s and 0.6 rad/s, ``decision_time = 0.5`` s; actuation noise ``N(0, 0.03^2)`` m/s
   forward, ``N(0, 0.02^2)`` lateral, ``N(0, 0.05^2)`` rad/s yaw rate per decision.
@@ -73,7 +74,8 @@ class TargetFinding(RobotProblem):
     """The TargetFinding problem (see the module docstring).
 
     Args:
-        robot: ``"base"`` (the only one so far; ``"quadruped"`` is refused as not implemented).
+        robot: ``"base"`` (velocity-tracking floating base) or ``"quadruped"`` (dm-control's
+            quadruped walking a scripted trot; its joints join the state).
         start_region: ``(x_low, x_high, y_low, y_high)`` of the uniform start position.
         initial_yaw_range: the start heading's uniform range (rad).
         range_noise: standard deviation of the lidar's range noise (m).

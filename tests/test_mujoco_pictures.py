@@ -1,0 +1,60 @@
+"""Episode pictures of the robot problems: the recorder, the strip, and `voila bench --render`."""
+import numpy as np
+import pytest
+import torch
+from torchrl.envs.utils import RandomPolicy
+
+from torchrl_voila.cli.main import main
+from torchrl_voila.envs import make
+from torchrl_voila.envs.mujoco.episode_picture import EpisodeRecorder, episode_strip
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def recorded(problem, steps=3, **kwargs):
+    env = make(problem, expose_state=True, seed=0, num_threads=0, **kwargs)
+    torch.manual_seed(0)
+    recorder = EpisodeRecorder(RandomPolicy(env.action_spec))
+    rollout = env.rollout(steps, policy=recorder, break_when_any_done=False)
+    return env, recorder, rollout
+
+
+def test_recorder_keeps_what_the_policy_was_shown():
+    env, recorder, rollout = recorded("target_finding")
+    assert len(recorder.states) == len(recorder.observations) == 3
+    assert torch.equal(torch.stack(recorder.observations), rollout["observation"])
+    assert torch.equal(torch.stack([s["position"] for s in recorder.states]), rollout["state", "position"])
+    recorder.reset()
+    assert recorder.states == [] and recorder.observations == []
+    hidden = make("target_finding", seed=0, num_threads=0)
+    with pytest.raises(KeyError, match="expose_state=True"):
+        hidden.rollout(1, policy=EpisodeRecorder(RandomPolicy(hidden.action_spec)))
+
+
+def test_strip_shows_the_camera_frames_beside_the_top_view(tmp_path):
+    env, recorder, _ = recorded("legged_navigation", wall_config=1)
+    path = tmp_path / "strip.png"
+    strip = episode_strip(env.model, [*recorder.states, env.true_state], recorder.observations, path=path, size_px=128)
+    assert strip.shape == (128, 256, 3) and strip.dtype == np.uint8
+    assert path.read_bytes()[:8] == PNG_MAGIC
+    # Right half, top left quarter: the first camera frame, 32 x 32 upscaled by 2.
+    first = recorder.observations[0].permute(1, 2, 0).numpy()
+    assert np.array_equal(strip[:64:2, 128:192:2], first)
+    assert (strip[:, :128] != 255).any()  # the top view is drawn
+    with pytest.raises(TypeError, match="robot problems"):
+        episode_strip(make("tiger").model, [], [])
+
+
+def test_bench_render_writes_a_strip_per_cell_and_refuses_other_problems(tmp_path, capsys):
+    out = tmp_path / "bench"
+    status = main(["bench", "--problem", "target_finding", "--planner", "random", "--budget", "0.01",
+                   "--episodes", "1", "--max-steps", "2", "--out", str(out), "--no-progress", "--render",
+                   "--problem-kwargs", "num_threads=0"])
+    assert status == 0
+    assert (out / "episode_random_0.01s.png").read_bytes()[:8] == PNG_MAGIC
+    capsys.readouterr()
+    status = main(["bench", "--problem", "tiger", "--planner", "random", "--episodes", "1",
+                   "--out", str(tmp_path / "tiger"), "--no-progress", "--render"])
+    assert status == 2
+    assert "--render draws the MuJoCo robot problems" in capsys.readouterr().err
