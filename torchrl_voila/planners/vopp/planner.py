@@ -377,24 +377,26 @@ def plan(
     return (action, info, tree.clone()) if return_tree else (action, info)
 
 
-def iteration_size(config: VOPPConfig, time_budget: float | None, step_seconds: float | None, num_actions: int) -> int:
+def iteration_size(config: VOPPConfig, time_budget: float | None, step_seconds: float | None) -> int:
     """Simulations per root and iteration: ``num_simulations``, or fewer where a time budget
     would not hold ``target_iterations`` iterations of them at ``step_seconds`` each step
-    (never fewer than ``min(num_simulations, max(|A|, 64))``, so every root action can be tried).
+    (never fewer than ``min(num_simulations, 64)``). A budget that cannot afford one
+    simulation per root action (MARS(20, 20)'s 625 at 0.01 s) tries a sample of them: the
+    budget comes first.
 
     Examples:
-        >>> iteration_size(VOPPConfig(num_simulations=1000, target_iterations=4), 0.01, 4e-6, 9)
+        >>> iteration_size(VOPPConfig(num_simulations=1000, target_iterations=4), 0.01, 4e-6)
         625
-        >>> iteration_size(VOPPConfig(num_simulations=1000, target_iterations=4), 0.01, 1e-4, 9)   # the floor
+        >>> iteration_size(VOPPConfig(num_simulations=1000, target_iterations=4), 0.01, 1e-4)   # the floor
         64
-        >>> iteration_size(VOPPConfig(num_simulations=1000), 1.0, 4e-6, 9)
+        >>> iteration_size(VOPPConfig(num_simulations=1000), 1.0, 4e-6)
         1000
     """
     num_sims = config.num_simulations
     if time_budget is None or not step_seconds or not math.isfinite(step_seconds) or step_seconds <= 0:
         return num_sims
     affordable = int(time_budget / (config.target_iterations * step_seconds))
-    return max(min(num_sims, max(num_actions, 64)), min(num_sims, affordable))
+    return max(min(num_sims, 64), min(num_sims, affordable))
 
 
 def _first_capacity(count: int) -> int:
@@ -430,7 +432,7 @@ def _plan(model, belief, config, generator, step_seconds=None, tree=None):
     start = time.perf_counter()
     deadline = start + time_budget if time_budget is not None else None
     iteration = 0
-    num_sims = iteration_size(config, time_budget if num_iterations is None else None, step_seconds, model.num_actions)
+    num_sims = iteration_size(config, time_budget if num_iterations is None else None, step_seconds)
     if tree is None:
         tree = empty_tree(
             num_roots, model.num_actions, observation_base=base, eta=config.eta,
