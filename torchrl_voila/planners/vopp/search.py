@@ -16,7 +16,8 @@ One level for every live simulation at once (paper Sec. III-A, "vectorized forwa
 At the depth limit the survivors add ``model.leaf_value`` of their state to their node. A
 simulation that needs a new edge or node when the tree is full stops where it stands and adds
 its leaf value there instead (its unfinished step is not counted). A search can also be cut at
-a level boundary by a wall-clock ``deadline``; the simulations stop like at the depth limit.
+a level boundary by a wall-clock ``deadline``, when the next level (timed as the last one)
+would end past it; the simulations stop like at the depth limit.
 
 Nodes of one depth are only ever visited at that level of an iteration, so the edges created
 at a node in one iteration are all created in one batch: no lookup of edges is needed (a
@@ -281,14 +282,18 @@ def simulate(
     record.touched.append(nodes)
     level = 0
     started = time.perf_counter() if deadline is not None else 0.0
+    level_start, level_seconds = started, 0.0
     while level < depth and group.numel():
         if deadline is not None and level > 0:
             if synchronize is not None:
                 synchronize()
             now = time.perf_counter()
+            level_seconds, level_start = now - level_start, now
             if level == 1:
-                record.first_level_seconds = now - started
-            if now >= deadline:
+                record.first_level_seconds = level_seconds
+            # Levels only shrink within an iteration (simulations stop, none start), so the
+            # last one's time bounds the next one's: stop if it would end past the deadline.
+            if now + level_seconds >= deadline:
                 record.cut_by_deadline = True
                 break
         num_sims = group.numel()
