@@ -187,3 +187,18 @@ def test_cli_train_rl_errors_name_the_flag(tmp_path, capsys):
     assert main(["train-rl", "--problem", "nope", "--frames", "10", "--out", str(tmp_path / "r")]) == 2
     assert "unknown problem 'nope'" in capsys.readouterr().err
     assert not (tmp_path / "r").exists()
+
+
+def test_image_observations_go_through_a_cnn_trained_with_each_network():
+    from torchrl.data import Bounded, Categorical
+
+    spec = Bounded(0, 255, shape=(3, 32, 32), dtype=torch.uint8)
+    nets = make_networks(spec, Categorical(5), TINY)
+    images = torch.randint(0, 256, (2, 3, 32, 32), dtype=torch.uint8)
+    td = TensorDict({"observation": images, "last_action": torch.tensor([-1, 4]),
+                     "is_init": torch.tensor([[True], [False]])}, [2])
+    out = nets.qvalue(nets.actor(td))
+    assert out["action"].shape == torch.Size([2]) and out["action_value"].shape == torch.Size([2, 5])
+    out["action_value"].sum().backward()
+    encoder = nets.qvalue[0].module.encoder  # the critic's own CNN gets the critic's gradient
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in encoder.parameters())

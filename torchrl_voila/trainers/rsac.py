@@ -31,6 +31,7 @@ import dataclasses
 import json
 import os
 import time
+import warnings
 from pathlib import Path
 from typing import Any, Callable
 
@@ -270,7 +271,10 @@ def _run(problem, run, frames, problem_kwargs, problem_record, model, config, st
 
 
 def _update(loss, optimizer, target_updater, buffer, config, metrics) -> dict:
-    batch = buffer.sample()
+    with warnings.catch_warnings():
+        # slices of episodes shorter than slice_len make a shorter batch: expected, not news every step
+        warnings.filterwarnings("ignore", message="SliceSampler returned a short flat batch")
+        batch = buffer.sample()
     out = slice_loss(loss, batch)
     total = out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]
     if not torch.isfinite(total):
