@@ -348,7 +348,8 @@ def plan(
         return_tree: also return the :class:`~torchrl_voila.planners.vopp.tree.VOPPTree`.
         step_seconds: measured seconds per simulated step (e.g. ``planning_time /
             num_simulated_steps`` of an earlier call); with a time budget it sizes the
-            iterations (``VOPPConfig.target_iterations``).
+            iterations (``VOPPConfig.target_iterations``). Without it, a budgeted call starts
+            with a probe iteration of at most 64 simulations that measures the cost.
         tree: a tree to go on growing in place (one root per belief row), e.g. the subtree
             :func:`~torchrl_voila.planners.vopp.reuse.extract_subtrees` kept from the last
             call; its iterations count on from its depth.
@@ -432,7 +433,12 @@ def _plan(model, belief, config, generator, step_seconds=None, tree=None):
     start = time.perf_counter()
     deadline = start + time_budget if time_budget is not None else None
     iteration = 0
-    num_sims = iteration_size(config, time_budget if num_iterations is None else None, step_seconds)
+    sizing_budget = time_budget if num_iterations is None else None
+    # Under a budget with no measured cost per step (a planner's first call), the first
+    # iteration is a probe of at most 64 simulations that measures it; the others are sized
+    # from the probe. Otherwise a full-size first level could take several small budgets.
+    probe = sizing_budget is not None and not step_seconds
+    num_sims = min(iteration_size(config, sizing_budget, step_seconds), 64 if probe else config.num_simulations)
     if tree is None:
         tree = empty_tree(
             num_roots, model.num_actions, observation_base=base, eta=config.eta,
@@ -488,6 +494,12 @@ def _plan(model, belief, config, generator, step_seconds=None, tree=None):
         num_steps += record.num_steps
         num_levels += record.depth_reached
         iteration += 1
+        if probe:
+            probe_steps = int(num_steps.sum())
+            if probe_steps:
+                num_sims = iteration_size(config, sizing_budget, (time.perf_counter() - start) / probe_steps)
+                sim_root = torch.arange(num_roots, device=device).repeat_interleave(num_sims)
+            probe = False
         if num_iterations is not None and iteration - first_iteration >= num_iterations:
             break
         if deadline is not None:
