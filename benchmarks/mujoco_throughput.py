@@ -2,6 +2,10 @@
 observation and reward together), the physics alone, and the sensors alone (camera frames/s,
 lidar scans/s), median of ``--repeats`` calls.
 
+Each rate is given per wall-clock second and per CPU second of this process (all its threads,
+``time.process_time``): on a machine shared with other jobs the wall-clock rate is a lower
+bound, while the CPU-time rate stays close to what one core gives when it is not shared.
+
     python benchmarks/mujoco_throughput.py --batch-sizes 1 64 1024 --threads 1 2
     python benchmarks/mujoco_throughput.py --problems target_finding --robot quadruped
 """
@@ -16,14 +20,16 @@ import torch
 from tensordict import TensorDict
 
 
-def timed(fn, repeats: int) -> float:
+def timed(fn, repeats: int) -> tuple[float, float]:
+    """Median ``(wall seconds, CPU seconds)`` of one call."""
     fn()  # warm-up: renderer context, rollout thread pool
-    times = []
+    walls, cpus = [], []
     for _ in range(repeats):
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), time.process_time()
         fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+        walls.append(time.perf_counter() - start)
+        cpus.append(time.process_time() - cpu)
+    return statistics.median(walls), statistics.median(cpus)
 
 
 def measure(problem: str, robot: str, batch: int, threads: int, repeats: int) -> dict:
@@ -33,19 +39,21 @@ def measure(problem: str, robot: str, batch: int, threads: int, repeats: int) ->
     belief = model.initial_belief(batch, generator=torch.Generator().manual_seed(0))
     action = torch.randint(model.num_actions, (batch,), generator=torch.Generator().manual_seed(1))
     td = TensorDict({"state": belief["state"], "action": action}, batch_size=[batch])
-    step_s = timed(lambda: model.step(td.clone(), validate=False), repeats)
+    step_s, step_cpu = timed(lambda: model.step(td.clone(), validate=False), repeats)
     qpos, qvel, mocap = model.physics(belief["state"])
     command = model.commands.velocities[action].double().numpy()
-    physics_s = timed(lambda: model.robot.execute(model.simulator, qpos, qvel, command,
-                                                  model.commands.decision_time, mocap), repeats)
+    physics_s, physics_cpu = timed(lambda: model.robot.execute(model.simulator, qpos, qvel, command,
+                                                               model.commands.decision_time, mocap), repeats)
     if hasattr(model, "render_frames"):
-        sensor, sensor_s = "camera frames", timed(lambda: model.render_frames(belief["state"]), repeats)
+        sensor, (sensor_s, sensor_cpu) = "camera frames", timed(lambda: model.render_frames(belief["state"]), repeats)
     else:
-        sensor, sensor_s = "lidar scans", timed(lambda: model.lidar_ranges(belief["state"]), repeats)
+        sensor, (sensor_s, sensor_cpu) = "lidar scans", timed(lambda: model.lidar_ranges(belief["state"]), repeats)
     return {
         "problem": problem, "robot": robot, "batch": batch, "threads": threads,
         "step_states_per_s": batch / step_s, "physics_states_per_s": batch / physics_s,
         "sensor": sensor, "sensor_per_s": batch / sensor_s,
+        "step_states_per_cpu_s": batch / max(step_cpu, 1e-9), "physics_states_per_cpu_s": batch / max(physics_cpu, 1e-9),
+        "sensor_per_cpu_s": batch / max(sensor_cpu, 1e-9),
         "physics_steps_per_decision": model.robot.steps_per_decision(model.commands.decision_time),
     }
 
@@ -67,9 +75,10 @@ def main() -> None:
                 row = measure(problem, args.robot, batch, threads, args.repeats)
                 rows.append(row)
                 print(f"{problem:18s} {args.robot:9s} threads {threads} batch {batch:5d}: step "
-                      f"{row['step_states_per_s']:9.0f} states/s, physics {row['physics_states_per_s']:9.0f} "
-                      f"states/s ({row['physics_steps_per_decision']} steps each), {row['sensor']} "
-                      f"{row['sensor_per_s']:8.0f}/s", flush=True)
+                      f"{row['step_states_per_s']:7.0f} states/s ({row['step_states_per_cpu_s']:7.0f} per CPU s), "
+                      f"physics {row['physics_states_per_s']:7.0f} ({row['physics_states_per_cpu_s']:7.0f}) states/s "
+                      f"({row['physics_steps_per_decision']} steps each), {row['sensor']} "
+                      f"{row['sensor_per_s']:6.0f}/s ({row['sensor_per_cpu_s']:6.0f})", flush=True)
     if args.json:
         from torchrl_voila.io.atomic import atomic_write_json
 

@@ -22,8 +22,8 @@ def recorded(problem, steps=3, **kwargs):
 
 def test_recorder_keeps_what_the_policy_was_shown():
     env, recorder, rollout = recorded("target_finding")
-    assert len(recorder.states) == len(recorder.observations) == 3
-    assert torch.equal(torch.stack(recorder.observations), rollout["observation"])
+    assert len(recorder.states) == 3 and len(recorder.observations) == 2  # the reset's placeholder is skipped
+    assert torch.equal(torch.stack(recorder.observations), rollout["next", "observation"][:2])
     assert torch.equal(torch.stack([s["position"] for s in recorder.states]), rollout["state", "position"])
     recorder.reset()
     assert recorder.states == [] and recorder.observations == []
@@ -38,12 +38,14 @@ def test_strip_shows_the_camera_frames_beside_the_top_view(tmp_path):
     strip = episode_strip(env.model, [*recorder.states, env.true_state], recorder.observations, path=path, size_px=128)
     assert strip.shape == (128, 256, 3) and strip.dtype == np.uint8
     assert path.read_bytes()[:8] == PNG_MAGIC
-    # Right half, top left quarter: the first camera frame, 32 x 32 upscaled by 2.
+    # Right half, top left quarter: the first camera frame (of the first step), 32 x 32 upscaled by 2.
     first = recorder.observations[0].permute(1, 2, 0).numpy()
     assert np.array_equal(strip[:64:2, 128:192:2], first)
     assert (strip[:, :128] != 255).any()  # the top view is drawn
     with pytest.raises(TypeError, match="robot problems"):
         episode_strip(make("tiger").model, [], [])
+    with pytest.raises(ValueError, match="at most T observations"):
+        episode_strip(env.model, recorder.states[:1], recorder.observations)
 
 
 def test_bench_render_writes_a_strip_per_cell_and_refuses_other_problems(tmp_path, capsys):

@@ -64,7 +64,12 @@ def test_scene_builds_with_the_quadruped_for_every_wall_configuration(legged):
         assert mocap[legged._mocap_ids[0], :2].tolist() == [WALL_X[0], WALL_CONFIGS[config][0]]
     frames = legged.render_frames(standing(legged, [(-8.0, 0.0), (-8.0, 0.0)], wall_config=1))
     assert frames.shape == (2, 3, 32, 32) and frames.dtype == torch.uint8
-    assert frames.float().std() > 5  # the camera sees the scene, not its own body
+    # The camera looks ahead at the same height as the base robot's, so from the same pose it
+    # sees nearly the same frame (not the sky, the ground or its own body).
+    base = LeggedNavigation(wall_config=1, num_threads=0)
+    seen = base.render_frames(base.initial_belief(1, generator=torch.Generator().manual_seed(0))["state"].update(
+        base.robot.initial_state(torch.tensor([[-8.0, 0.0]]), torch.zeros(1))))
+    assert (frames[0].float() - seen[0].float()).abs().mean() < 12
 
 
 def test_steps_batched_deterministic_and_upright_under_each_command(legged):

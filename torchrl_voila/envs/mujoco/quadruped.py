@@ -56,6 +56,10 @@ _FORWARD_SIGN = np.sign(np.sin(_MOUNT))
 _PHASE_OFFSET = np.array([0.0, 0.5, 0.0, 0.5])
 #: Radius of dm-control's standing quadruped (toe circle plus toe) at scale 1 (m).
 NATURAL_RADIUS = 0.92
+#: Camera orientation looking along the torso's +x, image up = +z (MuJoCo cameras look along
+#: their -z): the columns of its frame are x = -y_body, y = +z_body, z = -x_body.
+_LOOK_AHEAD = np.empty(4)
+mujoco.mju_mat2Quat(_LOOK_AHEAD, np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]).reshape(-1))
 _CTRL_LOW = np.array([-1.0, -1.0, -0.8] * 4)
 _CTRL_HIGH = np.array([1.0, 1.1, 0.8] * 4)
 
@@ -212,9 +216,8 @@ class QuadrupedRobot(Robot):
         _world_geoms_to_drop(child)
         base = child.body("base")
         front = 0.3 * self.scale + 0.02  # just ahead of the torso ellipsoid
-        camera = base.add_camera(name="camera", pos=[front, 0.0, self.camera_height - self.standing_height],
-                                 fovy=self.camera_fovy)
-        camera.alt.xyaxes = [0, -1, 0, 0, 0, 1]
+        base.add_camera(name="camera", pos=[front, 0.0, self.camera_height - self.standing_height],
+                        fovy=self.camera_fovy, quat=_LOOK_AHEAD)
         base.add_site(name="lidar", pos=[0.0, 0.0, self.sensor_height - self.standing_height], size=[0.02, 0, 0])
         if self.camera_height - self.standing_height > 0.05:  # a mast holds the raised sensors
             top = max(self.camera_height, self.sensor_height) - self.standing_height
