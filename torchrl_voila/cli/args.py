@@ -13,7 +13,8 @@ import os
 import tempfile
 from pathlib import Path
 
-__all__ = ["parse_key_values", "build_model", "build_policy", "check_output_folder", "check_output_file"]
+__all__ = ["parse_key_values", "build_model", "build_policy", "check_output_folder", "check_output_file",
+           "add_backend_arguments", "backend_from_args"]
 
 #: Spellings of the non-finite floats, which neither Python literals nor JSON have.
 _NON_FINITE = {"nan": math.nan, "inf": math.inf, "+inf": math.inf, "-inf": -math.inf,
@@ -142,3 +143,59 @@ def check_output_file(path: str | os.PathLike, *, flag: str = "--out") -> Path:
         raise ValueError(f"{flag} {path}: {path.parent} is a file, not a folder")
     _probe(path.parent, flag, path)
     return path
+
+
+def add_backend_arguments(parser, *, unit: str = "episode task") -> None:
+    """``--backend local|ray``, ``--ray-address`` and each Ray worker's ``--cpus-per-worker`` and
+    ``--gpus-per-worker`` (``unit``: what one Ray worker is, for the help)."""
+    parser.add_argument("--backend", choices=["local", "ray"], default="local",
+                        help="local: this machine's processes (default); ray: a Ray cluster "
+                             "(pip install \"torchrl_voila[ray]\"; see docs/distributed.md)")
+    parser.add_argument("--ray-address", default=None, metavar="HOST:PORT",
+                        help="with --backend ray: the cluster's head (what `ray start --head` prints, ray://HOST:PORT "
+                             "or auto); default: start a local cluster")
+    parser.add_argument("--cpus-per-worker", type=float, default=1.0,
+                        help=f"with --backend ray: CPUs each {unit} reserves (default 1)")
+    parser.add_argument("--gpus-per-worker", type=float, default=0.0,
+                        help=f"with --backend ray: GPUs each {unit} reserves, e.g. 0.25 (default 0)")
+
+
+def backend_from_args(args, *, connect: bool = True):
+    """``"local"``, or the :class:`~torchrl_voila._ray.RayBackend` the flags describe, connected
+    (with ``connect``) so that a bad ``--ray-address`` fails before any work.
+
+    Examples:
+        >>> import argparse
+        >>> parser = argparse.ArgumentParser()
+        >>> add_backend_arguments(parser)
+        >>> backend_from_args(parser.parse_args([]))
+        'local'
+        >>> backend_from_args(parser.parse_args(["--backend", "ray", "--gpus-per-worker", "0.5"]), connect=False)
+        RayBackend(address=None, num_cpus=1.0, num_gpus=0.5, max_retries=3, init_kwargs={})
+        >>> backend_from_args(parser.parse_args(["--ray-address", "head:6379"]))
+        Traceback (most recent call last):
+        ...
+        ValueError: --ray-address, --cpus-per-worker and --gpus-per-worker need --backend ray
+        >>> backend_from_args(parser.parse_args(["--backend", "ray", "--cpus-per-worker", "0"]))
+        Traceback (most recent call last):
+        ...
+        ValueError: --cpus-per-worker: RayBackend: num_cpus must be a finite number > 0, got 0.0
+    """
+    from torchrl_voila._ray import RayBackend, RayConnectionError
+
+    if args.backend == "local":
+        if args.ray_address is not None or args.cpus_per_worker != 1.0 or args.gpus_per_worker != 0.0:
+            raise ValueError("--ray-address, --cpus-per-worker and --gpus-per-worker need --backend ray")
+        return "local"
+    for flag, name in (("--cpus-per-worker", "num_cpus"), ("--gpus-per-worker", "num_gpus")):
+        try:
+            RayBackend(**{name: getattr(args, flag[2:].replace("-", "_"))})
+        except ValueError as err:
+            raise ValueError(f"{flag}: {err}") from None
+    try:
+        backend = RayBackend(address=args.ray_address, num_cpus=args.cpus_per_worker, num_gpus=args.gpus_per_worker)
+        if connect:
+            backend.connect()
+    except RayConnectionError as err:
+        raise RayConnectionError(f"{'--ray-address' if args.ray_address else '--backend ray'}: {err}") from err
+    return backend

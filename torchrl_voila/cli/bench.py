@@ -7,7 +7,8 @@ the mean discounted return with its 95 % confidence interval and one of the succ
 writes to ``--out``:
 
 * ``results.json``: the configuration, one summary per cell and every episode's result
-  (rewritten atomically after each cell, so an interrupted run keeps what it finished);
+  (rewritten atomically after every episode, the cell being played under ``"in_progress"``,
+  so an interrupted run keeps what it finished; ``--resume`` plays only what it lacks);
 * ``table.md``: the printed tables;
 * ``return_vs_budget.png``: the headline metric against the budget (log x), one line per
   planner with its confidence band. The headline is the success rate for
@@ -20,15 +21,19 @@ Planners without a budget (``random``) run once and fill every budget column.
 Example (the paper's full Navigation row; the defaults finish in minutes on a laptop CPU)::
 
     voila bench --problem navigation --planner vopp pomcp --budget 0.01 0.05 0.1 1.0 --episodes 200
+
+``--backend ray`` runs the episodes as Ray tasks on a cluster (``--ray-address``, default a
+new local one), ``--workers`` of them at once, with the same results (docs/distributed.md).
 """
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import time
 from pathlib import Path
 
-from torchrl_voila.cli.args import parse_key_values
+from torchrl_voila.cli.args import add_backend_arguments, backend_from_args, parse_key_values
 from torchrl_voila.data.atomic import atomic_write, atomic_write_json
 
 __all__ = ["configure", "run", "parse_key_values"]
@@ -77,6 +82,48 @@ def paired_tables(cells: list[dict], *, baseline: str = BASELINE_PLANNER) -> str
     return "\n".join(lines) + "\n"
 
 
+#: Settings that change how a bench runs, not its results: a run may resume with others.
+RUN_ONLY_SETTINGS = ("workers", "backend")
+
+
+def resumable_cells(path: Path, config: dict) -> dict[tuple[str, float], list[dict]]:
+    """The episodes of an earlier ``results.json`` that a run of ``config`` can keep, by
+    ``(planner, budget)`` (empty when there is no file).
+
+    Raises ValueError when the file is not a bench report or was written with other settings
+    (``--workers`` and ``--backend`` aside), so two experiments' episodes never mix.
+
+    Examples:
+        >>> import json, tempfile
+        >>> path = Path(tempfile.mkdtemp()) / "results.json"
+        >>> config = {"problem": "tiger", "episodes": 3, "workers": 1, "backend": "local"}
+        >>> path.write_text(json.dumps({"config": config, "cells": [],
+        ...     "in_progress": {"planner": "vopp", "budget": 0.1, "episodes": [{"seed": 0}]}}))  # doctest: +ELLIPSIS
+        1...
+        >>> resumable_cells(path, {**config, "workers": 4, "backend": "ray"})
+        {('vopp', 0.1): [{'seed': 0}]}
+        >>> resumable_cells(path, {**config, "episodes": 5})
+        Traceback (most recent call last):
+        ...
+        ValueError: --resume: ... was written with other settings (episodes differ); pass another --out or drop --resume
+    """
+    if not path.is_file():
+        return {}
+    try:
+        previous = json.loads(path.read_text())
+        wanted = json.loads(json.dumps(config))  # as the file holds it (tuples become lists)
+        different = sorted(key for key in set(wanted) | set(previous["config"])
+                           if key not in RUN_ONLY_SETTINGS and previous["config"].get(key) != wanted.get(key))
+        cells = {(cell["planner"], float(cell["budget"])): cell["episodes"]
+                 for cell in [*previous["cells"], previous.get("in_progress")] if cell}
+    except (ValueError, KeyError, TypeError, AttributeError) as err:
+        raise ValueError(f"--resume: {path} is not a results file of `voila bench` ({err!r})") from err
+    if different:
+        raise ValueError(f"--resume: {path} was written with other settings ({', '.join(different)} differ); "
+                         "pass another --out or drop --resume")
+    return cells
+
+
 def split_planner_kwargs(items: list[str] | None, planners: list[str]) -> dict[str, dict]:
     """``--planner-kwargs num_particles=1000 pomcp.exploration=5`` -> kwargs per planner.
 
@@ -113,7 +160,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--planner-kwargs", nargs="*", default=[], metavar="[PLANNER.]KEY=VALUE",
         help="planner arguments, e.g. num_particles=1000 pomcp.rollout=heuristic",
     )
-    parser.add_argument("--workers", type=int, default=1, help="episode processes (default 1)")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="episode processes, or with --backend ray episode tasks at once (default 1)")
+    add_backend_arguments(parser)
     parser.add_argument("--seed", type=int, default=0, help="seed of the first episode (default 0)")
     parser.add_argument("--device", default="cpu", help="device of the env and the planners' models (default cpu)")
     parser.add_argument("--max-steps", type=int, default=None, help="truncate episodes (default: the problem's length)")
@@ -123,6 +172,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--out", default=None, help="output folder (default results/bench_<problem>_<time>)")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")
+    parser.add_argument("--resume", action="store_true",
+                        help="keep the episodes already in OUT/results.json (an interrupted run of the same settings; "
+                             "--workers and --backend may differ) and play only the missing ones")
     parser.add_argument("--render", action="store_true",
                         help="robot problems: also write OUT/episode_<planner>_<budget>s.png, the first episode "
                              "of each cell from above with its trajectory and camera frames or lidar scan")
@@ -131,7 +183,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from torchrl_voila.cli.args import build_model, build_policy, check_output_folder
     from torchrl_voila.envs.validation import check_budget
-    from torchrl_voila.trainers.evaluation import evaluate, format_table, planner_uses_budget, summarize
+    from torchrl_voila.trainers.evaluation import (EpisodeResult, evaluate, format_table, planner_uses_budget,
+                                                   summarize)
 
     # Errors are raised, naming the flag; `voila`'s main prints them as one line on stderr.
     budgets = [check_budget("", b, "--budget") for b in args.budget]
@@ -148,6 +201,8 @@ def run(args: argparse.Namespace) -> int:
         check_renderable(model, args.problem)
     for name in args.planner:
         build_policy(name, model, {**planner_kwargs[name], "time_budget": budgets[0]}, given=planner_kwargs[name])
+
+    backend = backend_from_args(args)  # a bad --ray-address fails here, before the output folder
 
     metric = args.metric
     if metric == "auto":
@@ -167,12 +222,15 @@ def run(args: argparse.Namespace) -> int:
             "episodes": args.episodes,
             "seed": args.seed,
             "workers": args.workers,
+            "backend": args.backend,
             "device": args.device,
             "max_steps": args.max_steps,
             "metric": metric,
         },
         "cells": [],
+        "in_progress": None,
     }
+    previous = resumable_cells(out / "results.json", report["config"]) if args.resume else {}
     summaries: dict[str, dict[float, dict]] = {}
     progress = not args.no_progress
     for name in args.planner:
@@ -182,12 +240,21 @@ def run(args: argparse.Namespace) -> int:
             kwargs = dict(planner_kwargs[name])
             if uses_budget:
                 kwargs["time_budget"] = budget
+            completed = [EpisodeResult.from_dict(e) for e in previous.get((name, budget), [])]
+            partial = {"planner": name, "budget": budget, "episodes": [r.to_dict() for r in completed]}
+            report["in_progress"] = partial
+
+            def stream(result, partial=partial) -> None:
+                partial["episodes"].append(result.to_dict())
+                atomic_write_json(out / "results.json", report)
+
             results = evaluate(
                 args.problem, name, problem_kwargs=problem_kwargs, planner_kwargs=kwargs,
                 episodes=args.episodes, seed=args.seed, workers=args.workers, progress=progress,
-                device=args.device, max_steps=args.max_steps,
-                desc=f"{name} @ {budget:g} s" if uses_budget else name,
+                device=args.device, max_steps=args.max_steps, backend=backend,
+                desc=f"{name} @ {budget:g} s" if uses_budget else name, completed=completed, on_result=stream,
             )
+            report["in_progress"] = None
             summary = summarize(results)
             cell_budgets = [budget] if uses_budget else budgets
             for cell_budget in cell_budgets:

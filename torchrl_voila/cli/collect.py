@@ -3,12 +3,15 @@
 Example (the paper's data set size; resumable: rerun with a larger ``--transitions``)::
 
     voila collect --problem floor_positioning --transitions 50000 --out data/floor
+
+``--backend ray --workers N`` collects with TorchRL's ``RayCollector`` (N collector actors on a
+Ray cluster) into the same data-set format (docs/distributed.md).
 """
 from __future__ import annotations
 
 import argparse
 
-from torchrl_voila.cli.args import parse_key_values
+from torchrl_voila.cli.args import add_backend_arguments, backend_from_args, parse_key_values
 
 __all__ = ["configure", "run", "parse_problem_args"]
 
@@ -28,7 +31,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--problem", default="floor_positioning", help="registered problem name")
     parser.add_argument("--transitions", type=int, default=50_000, help="target data set size (paper: 50000)")
     parser.add_argument("--out", required=True, help="data set folder (created; resumed if it exists)")
-    parser.add_argument("--workers", type=int, default=1, help="collector processes (MultiSyncCollector if > 1)")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="collector processes (MultiSyncCollector if > 1), or with --backend ray collector actors")
+    add_backend_arguments(parser, unit="collector actor")
     parser.add_argument("--envs-per-worker", type=int, default=64, help="batched envs per worker")
     parser.add_argument("--frames-per-batch", type=int, default=4096, help="transitions per committed chunk")
     parser.add_argument("--seed", type=int, default=0)
@@ -58,6 +63,7 @@ def run(args: argparse.Namespace) -> int:
         if value < 1:
             raise ValueError(f"{flag} must be >= 1, got {value}")
     check_output_folder(args.out, create=False)
+    backend = backend_from_args(args)  # a bad --ray-address fails here, before the data set
     collect_transitions(
         args.problem,
         args.transitions,
@@ -69,5 +75,6 @@ def run(args: argparse.Namespace) -> int:
         frames_per_batch=args.frames_per_batch,
         seed=args.seed,
         progress=not args.no_progress,
+        backend=backend,
     )
     return 0

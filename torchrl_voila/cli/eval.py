@@ -10,7 +10,9 @@ discounted return with 95 % CIs and writes them, with every episode, to a JSON f
 
 The file is rewritten (atomically) after every finished episode with ``"complete": false``,
 so an interrupted run loses only the episodes in progress; ``--resume`` plays only the seeds
-that file lacks, provided it was written with the same settings.
+that file lacks, provided it was written with the same settings. ``--backend ray`` plays the
+episodes as Ray tasks (same results, same file; the model's path must be readable on every
+node): see docs/distributed.md.
 """
 from __future__ import annotations
 
@@ -24,6 +26,8 @@ __all__ = ["configure", "run", "load_learned_model"]
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
+    from torchrl_voila.cli.args import add_backend_arguments
+
     parser.add_argument("--run", required=True, help="run folder of `voila train` (or a learned_model.pt file)")
     parser.add_argument("--problem", default=None, help="problem to evaluate on (default: the one trained on)")
     parser.add_argument("--problem-arg", action="append", metavar="KEY=VALUE", help="problem constructor argument")
@@ -31,6 +35,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--budget", type=float, default=0.1, help="planning time per step in seconds (paper: 1.0)")
     parser.add_argument("--num-simulations", type=int, default=None, help="VOPP simulations per iteration")
     parser.add_argument("--num-particles", type=int, default=None, help="belief particles")
+    parser.add_argument("--num-iterations", type=int, default=None,
+                        help="VOPP iterations per step (default: as many as the budget allows); fixed "
+                             "iterations make results repeat exactly, on any backend, with the budget as a cap")
     parser.add_argument("--rejuvenation-scale", type=float, default=None,
                         help="the filter's learned-model roughening, a fraction of each state feature's std "
                              "(default: the model's, 0.03; 0 turns it off)")
@@ -45,7 +52,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--transition-temperature", type=float, default=None,
                         help="scale of f_T's noise in [0, 1] (default: the model's, 1; 0 draws the central, "
                              "deterministic transition)")
-    parser.add_argument("--workers", type=int, default=1, help="episode worker processes")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="episode worker processes, or with --backend ray episode tasks at once")
+    add_backend_arguments(parser)
     parser.add_argument("--seed", type=int, default=0, help="seed of the first episode")
     parser.add_argument("--device", default=None, help="cpu (default) or cuda")
     parser.add_argument("--out", default=None, help="results JSON (default RUN/eval_<problem>_<budget>s.json), "
@@ -77,7 +86,7 @@ def load_learned_model(path: str, problem: str, problem_kwargs: dict, device: st
 
 
 def run(args: argparse.Namespace) -> int:
-    from torchrl_voila.cli.args import build_model, check_output_file
+    from torchrl_voila.cli.args import backend_from_args, build_model, check_output_file
     from torchrl_voila.cli.collect import parse_problem_args
     from torchrl_voila.envs.validation import check_budget
     from torchrl_voila.data.atomic import atomic_write_json
@@ -124,6 +133,8 @@ def run(args: argparse.Namespace) -> int:
         planner_kwargs["num_simulations"] = args.num_simulations
     if args.num_particles is not None:
         planner_kwargs["num_particles"] = args.num_particles
+    if args.num_iterations is not None:
+        planner_kwargs["num_iterations"] = args.num_iterations
     out = Path(args.out) if args.out else (model_path.parent / f"eval_{problem}_{args.budget:g}s.json")
     check_output_file(out, flag="--out")  # before the first episode, not after it
     settings = {
@@ -157,11 +168,12 @@ def run(args: argparse.Namespace) -> int:
         finished[result.seed] = result
         write(complete=False)
 
+    backend = backend_from_args(args)  # a bad --ray-address fails here, before any episode
     if completed:
         print(f"resuming: {len(completed)} of {args.episodes} episodes already in {out}")
     try:
         results = _evaluate(evaluate, problem, problem_kwargs, planner_kwargs, model_path, args,
-                            completed=completed, on_result=on_result)
+                            completed=completed, on_result=on_result, backend=backend)
     except NotImplementedError as err:  # e.g. a planner without continuous-observation support
         print(f"voila eval: VOPP cannot plan with this model: {err}", file=sys.stderr)
         return 2
@@ -226,7 +238,8 @@ def _resumed_episodes(out: Path, settings: dict, seed: int, episodes: int, force
     return [r for r in records if r.seed in wanted]
 
 
-def _evaluate(evaluate, problem, problem_kwargs, planner_kwargs, model_path, args, completed=(), on_result=None):
+def _evaluate(evaluate, problem, problem_kwargs, planner_kwargs, model_path, args, completed=(), on_result=None,
+              backend="local"):
     """Run the harness: the real problem's env, VOPP planning with the learned model."""
     return evaluate(
         problem,
@@ -243,4 +256,5 @@ def _evaluate(evaluate, problem, problem_kwargs, planner_kwargs, model_path, arg
         desc=f"VOPP + learned model on {problem}",
         completed=completed,
         on_result=on_result,
+        backend=backend,
     )

@@ -1,7 +1,9 @@
 """Offline, task-agnostic data collection (paper Sec. III-B.1) into a replay buffer on disk.
 
 :func:`collect_transitions` runs TorchRL's :class:`~torchrl.collectors.Collector` (or a
-:class:`~torchrl.collectors.MultiSyncCollector` over worker processes) with a uniform
+:class:`~torchrl.collectors.MultiSyncCollector` over worker processes, or with
+``backend="ray"`` a :class:`~torchrl.collectors.distributed.RayCollector` over Ray actors on a
+cluster, docs/distributed.md) with a uniform
 :class:`~torchrl.envs.utils.RandomPolicy` on the real env built with ``expose_state=True``,
 so every transition records the hidden true state: ``state``, ``action``, ``observation``
 and, under ``"next"``, ``state``, ``observation``, ``reward``, ``done``, ``terminated``,
@@ -34,6 +36,7 @@ import hashlib
 import json
 import os
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -42,6 +45,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import RandomSampler, TensorDictReplayBuffer, TensorStorage
 from tqdm.auto import tqdm
 
+from torchrl_voila._ray import RayBackend, resolve_backend
 from torchrl_voila.data import storage as disk
 from torchrl_voila.io.atomic import atomic_write_json
 from torchrl_voila.io.lock import LOCK_NAME, FolderLockedError, folder_lock
@@ -151,14 +155,49 @@ def _env_factory(problem: str, problem_kwargs: dict, envs_per_worker: int, seed:
     )
 
 
-def _build_collector(problem, problem_kwargs, envs_per_worker, num_workers, frames_per_batch, total_frames, seed):
+def _seeded_random_policy(action_spec, seed: int, torch_threads: int):
+    """A RandomPolicy for a Ray collector actor, whose global RNG (which the policy draws
+    from) is seeded here, in the actor's own process."""
+    from torchrl.envs.utils import RandomPolicy
+
+    torch.set_num_threads(torch_threads)
+    torch.manual_seed(seed)
+    return RandomPolicy(action_spec)
+
+
+def _build_ray_collector(env_fn, action_spec, backend: RayBackend, num_workers, frames_per_batch, total_frames,
+                         seed):
+    """TorchRL's RayCollector: ``num_workers`` collector actors with the backend's resources,
+    stepped together (``sync``), so a batch stacks one rollout per actor in actor order."""
+    from torchrl.collectors import Collector
+    from torchrl.collectors.distributed import RayCollector
+
+    factories = [functools.partial(_seeded_random_policy, action_spec, seed + i,
+                                   backend.torch_threads) for i in range(num_workers)]
+    with warnings.catch_warnings():
+        # A RandomPolicy has no weights to ship to the actors; TorchRL warns about that.
+        warnings.filterwarnings("ignore", message="The policy is not an nn.Module")
+        return RayCollector(
+            [env_fn] * num_workers, policy_factory=factories, collector_class=Collector,
+            frames_per_batch=frames_per_batch, total_frames=total_frames, sync=True,
+            remote_configs=backend.task_options(),
+        )
+
+
+def _build_collector(problem, problem_kwargs, envs_per_worker, num_workers, frames_per_batch, total_frames, seed,
+                     backend: RayBackend | None = None):
     from torchrl.collectors import Collector, MultiSyncCollector
     from torchrl.envs.utils import RandomPolicy
 
     env_fn = _env_factory(problem, problem_kwargs, envs_per_worker, seed)
     probe = env_fn()
     policy = RandomPolicy(probe.action_spec)
-    if num_workers == 1:
+    if backend is not None:
+        action_spec = probe.action_spec
+        probe.close()
+        collector = _build_ray_collector(env_fn, action_spec, backend, num_workers, frames_per_batch, total_frames,
+                                         seed)
+    elif num_workers == 1:
         collector = Collector(probe, policy, frames_per_batch=frames_per_batch, total_frames=total_frames)
     else:
         probe.close()
@@ -170,9 +209,17 @@ def _build_collector(problem, problem_kwargs, envs_per_worker, num_workers, fram
     return collector
 
 
-def _to_transitions(batch: TensorDictBase, traj_offset: int) -> TensorDict:
-    """Flatten a collector batch ``[..., T]`` to ``[N]`` transitions with global trajectory ids."""
+def _to_transitions(batch: TensorDictBase, traj_offset: int, per_worker_ids: bool = False) -> TensorDict:
+    """Flatten a collector batch ``[..., T]`` to ``[N]`` transitions with global trajectory ids.
+
+    ``per_worker_ids``: the batch is ``[workers, ..., T]`` from collectors that each number their
+    trajectories from 0 (Ray's actors); worker ``w``'s id ``i`` becomes ``i * workers + w``.
+    """
     traj_ids = batch.get(("collector", "traj_ids"))
+    if per_worker_ids:
+        workers = traj_ids.shape[0]
+        worker = torch.arange(workers, device=traj_ids.device).reshape(-1, *[1] * (traj_ids.dim() - 1))
+        traj_ids = traj_ids.long() * workers + worker
     flat = batch.exclude("collector").reshape(-1).to_tensordict()
     flat.set("traj_id", traj_ids.reshape(-1).long() + traj_offset)
     return flat
@@ -208,7 +255,7 @@ def _commit(out_dir: Path, manifest: dict) -> None:
 
 
 def _collect_missing(out_dir, manifest, problem, problem_kwargs, collection_kwargs, num_transitions,
-                     envs_per_worker, num_workers, frames_per_batch, seed, progress) -> None:
+                     envs_per_worker, num_workers, frames_per_batch, seed, progress, backend=None) -> None:
     """Run a collector segment for the transitions ``manifest`` lacks, committing batch by batch."""
     committed = manifest["num_transitions"]
     missing = num_transitions - committed
@@ -227,16 +274,19 @@ def _collect_missing(out_dir, manifest, problem, problem_kwargs, collection_kwar
     traj_offset = manifest["next_traj_id"]
     bar = tqdm(total=num_transitions, initial=committed, disable=not progress,
                desc=f"collect {problem}", unit="tr", dynamic_ncols=True)
-    with torch.random.fork_rng(devices=[]):
+    with torch.random.fork_rng(devices=[]), warnings.catch_warnings():
+        # RayCollector asks for a weight sync first; a RandomPolicy has no weights to sync.
+        warnings.filterwarnings("ignore", message="RayCollector iteration started before weight synchronization")
         torch.manual_seed(segment_seed)  # RandomPolicy draws from the global RNG
         collector = _build_collector(
             problem, {**problem_kwargs, **collection_kwargs}, envs_per_worker, num_workers, frames_per_batch,
-            total_frames=-(-missing // frames_per_batch) * frames_per_batch, seed=segment_seed,
+            total_frames=-(-missing // frames_per_batch) * frames_per_batch, seed=segment_seed, backend=backend,
         )
         manifest["num_segments"] = segment + 1
         try:
             for batch in collector:
-                chunk = _to_transitions(batch, traj_offset)[: num_transitions - manifest["num_transitions"]]
+                chunk = _to_transitions(batch, traj_offset, per_worker_ids=backend is not None)[
+                    : num_transitions - manifest["num_transitions"]]
                 chunk_layout = _key_layout(chunk)
                 if layout is None:
                     layout = chunk_layout
@@ -247,7 +297,8 @@ def _collect_missing(out_dir, manifest, problem, problem_kwargs, collection_kwar
                 start, rows = manifest["num_transitions"], chunk.batch_size[0]
                 disk.write_rows(out_dir, layout, start, chunk)  # durable before the manifest counts it
                 manifest["leaves"] = disk.leaf_records(out_dir, layout, start + rows)
-                manifest["chunks"].append({"start": start, "num_transitions": rows, "segment": segment})
+                manifest["chunks"].append({"start": start, "num_transitions": rows, "segment": segment,
+                                           "backend": "local" if backend is None else "ray"})
                 manifest["num_transitions"] = start + rows
                 manifest["checksum"] = data_set_checksum(manifest)
                 manifest["next_traj_id"] = max(manifest["next_traj_id"], int(chunk["traj_id"].max()) + 1)
@@ -275,6 +326,7 @@ def collect_transitions(
     seed: int = 0,
     progress: bool = True,
     verbose: bool = True,
+    backend: str | RayBackend = "local",
 ) -> dict:
     """Collect ``num_transitions`` uniform-random-policy transitions of ``problem`` into ``out_dir``.
 
@@ -305,6 +357,9 @@ def collect_transitions(
             caller's torch RNG is left untouched).
         progress: show a tqdm bar.
         verbose: print the summary.
+        backend: ``"local"``, or ``"ray"`` / a :class:`~torchrl_voila._ray.RayBackend`:
+            ``num_workers`` collector actors of TorchRL's ``RayCollector`` on a Ray cluster (each
+            reserving the backend's CPUs and GPUs), writing the same format from this process.
 
     Returns:
         The summary dict (also saved as ``out_dir/summary.json``).
@@ -321,6 +376,10 @@ def collect_transitions(
     """
     from torchrl_voila.envs.registry import problem_class
 
+    ray_backend = resolve_backend(backend)
+    if ray_backend is not None:
+        # before the folder is touched, and before RayCollector, which would start a default cluster
+        ray_backend.connect()
     out_dir = Path(out_dir)
     manifest = read_manifest(out_dir) if (out_dir / MANIFEST).exists() else None  # a data set to resume
     if collection_kwargs is None:
@@ -357,7 +416,7 @@ def collect_transitions(
             _commit(out_dir, manifest)  # from here on the folder is a (still empty) data set
         disk.recover_storage(out_dir)
         _collect_missing(out_dir, manifest, problem, problem_kwargs, collection_kwargs, num_transitions,
-                         envs_per_worker, num_workers, frames_per_batch, seed, progress)
+                         envs_per_worker, num_workers, frames_per_batch, seed, progress, ray_backend)
         summary = summarize_transitions(out_dir, _locked=True)
         atomic_write_json(out_dir / SUMMARY, summary)
     if verbose:

@@ -9,7 +9,8 @@ planner meets the same true start states (and, for problems with one, the same t
 * :func:`run_episode` runs one episode of any TorchRL policy and returns an
   :class:`EpisodeResult`.
 * :func:`evaluate` builds a planner by name (:data:`PLANNERS`) or from a factory and runs many
-  episodes, in this process or in ``workers`` spawned processes, with a progress bar.
+  episodes, in this process, in ``workers`` spawned processes, or as Ray tasks on a cluster
+  (``backend="ray"``, :mod:`torchrl_voila.trainers.ray_backend`), with a progress bar.
 * :func:`summarize` gives mean return with a 95 % confidence interval, success rate, steps and
   planning time; :func:`format_table` lays out a planner x budget table like the paper's
   Table I.
@@ -31,6 +32,7 @@ from typing import Callable, Iterable, Mapping, Sequence
 import torch
 from tqdm.auto import tqdm
 
+from torchrl_voila._ray import RayBackend, resolve_backend
 from torchrl_voila.envs import registry as problem_registry
 
 __all__ = [
@@ -327,6 +329,7 @@ def evaluate(
     desc: str | None = None,
     completed: Iterable[EpisodeResult] | None = None,
     on_result: Callable[[EpisodeResult], None] | None = None,
+    backend: str | RayBackend = "local",
 ) -> list[EpisodeResult]:
     """Run ``episodes`` episodes of a planner on a registered problem.
 
@@ -339,7 +342,8 @@ def evaluate(
         episodes: number of episodes; episode ``i`` uses seed ``seed + i``.
         seed: seed of the first episode.
         workers: processes (spawned; one torch thread each); 1 runs in this process. Every
-            argument must then be picklable (names, kwargs, module-level factories).
+            argument must then be picklable (names, kwargs, module-level factories). On Ray:
+            the episode tasks in flight at once.
         progress: show a tqdm progress bar.
         device: device of the env and the planner's model.
         max_steps: episode truncation (default: the problem's episode length).
@@ -351,6 +355,10 @@ def evaluate(
             given. Each must be one of this call's seeds.
         on_result: called with each newly finished episode's result as it arrives (in
             completion order, not seed order), e.g. to write partial results to disk.
+        backend: ``"local"`` (this process or a local process pool), ``"ray"`` (episode tasks
+            on the Ray cluster this process is connected to, else a new local one) or a
+            :class:`~torchrl_voila._ray.RayBackend` (address, CPUs and GPUs per task, retries).
+            Every backend gives the same results for the same seeds (fixed iterations).
 
     Returns:
         The episodes' results, in seed order.
@@ -365,6 +373,7 @@ def evaluate(
         raise ValueError(f"episodes must be a positive int, got {episodes!r}")
     if not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers must be a positive int, got {workers!r}")
+    ray_backend = resolve_backend(backend)
     if isinstance(planner, str):
         resolve_planner(planner)  # fail fast on an unknown or broken planner, before any process starts
     key = problem.lower().replace("-", "_")
@@ -376,7 +385,7 @@ def evaluate(
         device=None if device is None else str(device),
         max_steps=max_steps,
         planner_model=planner_model,
-        problem_target=problem_registry._REGISTRY.get(key) if workers > 1 else None,
+        problem_target=problem_registry._REGISTRY.get(key) if workers > 1 or ray_backend else None,
     )
     seeds = [int(seed) + i for i in range(episodes)]
     done = {r.seed: r for r in (completed or ())}
@@ -397,7 +406,11 @@ def evaluate(
         bar.set_postfix(mean_return=f"{sum(r.discounted_return for r in results.values()) / len(results):.2f}")
 
     try:
-        if todo and workers == 1:
+        if todo and ray_backend is not None:
+            from torchrl_voila.trainers.ray_backend import run_episodes_on_ray  # imports ray: only here
+
+            run_episodes_on_ray(spec, todo, backend=ray_backend, workers=workers, record=record)
+        elif todo and workers == 1:
             env, policy = spec.build()
             for episode_seed in todo:
                 record(run_episode(env, policy, seed=episode_seed, max_steps=max_steps))
