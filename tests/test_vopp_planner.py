@@ -474,7 +474,7 @@ def test_num_levels_counts_every_search_level():
 
 def test_host_syncs_per_level_stay_bounded():
     # A regression bound on the calls that would stall a GPU (nonzero, unique, bool(t), int(t),
-    # .item(), ...): 21 per level on Navigation when this test was written.
+    # .item(), ...): about 20 per level on Navigation when this test was written.
     from torchrl_voila.envs import make_model
     from torchrl_voila.planners.vopp.host_syncs import HostSyncCounter
 
@@ -484,4 +484,4 @@ def test_host_syncs_per_level_stay_bounded():
         _, info = plan(model, belief, num_iterations=6, num_simulations=300)
     levels = int(info["num_levels"])
     assert levels >= 6
-    assert syncs.count / levels <= 24, dict(syncs.by_kind)
+    assert syncs.count / levels <= 22, dict(syncs.by_kind)

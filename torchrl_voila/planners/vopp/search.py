@@ -218,13 +218,13 @@ def _add_leaf_values(tree, model, nodes, state, depth, generator) -> None:
 
 def _observation_keys(model, observation, base: int) -> torch.Tensor:
     keys = model._observation_key(observation).long()
-    if keys.numel():
+    # One host sync per level for the check; the range is read only for the error message.
+    if keys.numel() and bool(((keys < 0) | (keys >= base)).any()):
         low, high = (int(bound) for bound in torch.aminmax(keys))
-        if low < 0 or high >= base:
-            raise POMDPInputError(
-                f"{model.name}.observation_key returned ids outside [0, {base}) (range [{low}, {high}]); "
-                "num_observation_keys must bound them"
-            )
+        raise POMDPInputError(
+            f"{model.name}.observation_key returned ids outside [0, {base}) (range [{low}, {high}]); "
+            "num_observation_keys must bound them"
+        )
     return keys
 
 
