@@ -54,7 +54,8 @@ Decisions (architecture.md 3.4 asks for them to be written down):
   limit) early enough for its backup (the last backup's duration is kept in reserve). A new
   iteration starts only if its first level (which always runs) and a backup fit, at the
   last iteration's first-level time; the very first iteration always runs, sized to the
-  budget from the previous call's cost per step (``target_iterations``).
+  budget from the previous call's cost per step (``target_iterations``), or, in a planner's
+  first call, as a probe of at most 64 simulations that measures that cost.
 * The model is called through its flat hooks (``_step``, ``_observation_key``,
   ``_leaf_value``, ``_observation_log_prob``): the batches are flat and trusted, and the
   public wrappers' reshapes and checks cost as much as a small model step. Planning runs in
