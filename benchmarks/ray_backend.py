@@ -4,7 +4,8 @@ overhead per episode.
 The same evaluation (a problem, a planner with a fixed number of iterations, ``--episodes``
 episodes) runs on each backend in turn: ``local`` with one process, ``local`` with a
 ``--workers`` process pool, and Ray with ``--workers`` episode tasks on a local cluster of
-``--workers`` CPUs (started once, before the timed runs; its start time is printed apart).
+``--workers`` CPUs (started once, before the timed runs; its start time is printed apart),
+then Ray again on the worker processes the first Ray run started ("ray, warm").
 For each it reports wall time, episodes per minute, and the overhead per episode: the worker
 time not spent inside episodes, ``(wall * workers - sum of episode wall times) / episodes``
 (process start, building the env and planner, shipping results). The results are checked to
@@ -67,8 +68,10 @@ def main() -> None:
     print(f"local Ray cluster of {args.workers} CPUs started in {cluster_start:.2f} s "
           f"(load average {os.getloadavg()[0]:.1f})")
     rows, outcomes = [], []
+    # "ray, warm": the same evaluation again, on the worker processes the first one started
+    # (Ray keeps them): what Ray costs per episode once its workers exist.
     for label, backend, workers in (("local", "local", 1), ("local pool", "local", args.workers),
-                                    ("ray", "ray", args.workers)):
+                                    ("ray", "ray", args.workers), ("ray, warm", "ray", args.workers)):
         row, outcome = measure(label, backend, workers, args, planner_kwargs)
         rows.append(row)
         outcomes.append(outcome)
