@@ -199,12 +199,12 @@ def test_spec_codec_round_trip_nested_and_projection():
         inner=Composite(grid=Unbounded(shape=(2, 3)), cell=Categorical(5, shape=())),
     )
     codec = SpecCodec(spec)
-    assert codec.dim == 2 + 6 + 1
+    assert codec.dim == 2 + 6 + 5  # the categorical cell is one-hot
     state = spec.rand((7,))
     back = codec.decode(codec.encode(state))
     for key in spec.keys(True, True):
         assert torch.equal(back[key], state[key]) and back[key].dtype == state[key].dtype
-    # out-of-space vectors are projected into the spec and integer leaves are rounded
+    # out-of-space vectors are projected into the spec; a categorical decodes by argmax
     vec = codec.encode(state)
     vec[:, 0], vec[:, 1], vec[:, -1] = -3.0, 9.0, 7.6
     projected = codec.decode(vec)

@@ -9,6 +9,7 @@ from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
 from torchrl_voila.envs import LearnedPOMDPModel, POMDPEnv, POMDPInputError, make
+from torchrl_voila.envs.model import POMDPModel
 from torchrl_voila.envs.problems import FloorPositioning, Tiger
 from torchrl_voila.modules import Generator, LikelihoodModel, ParticleFilter
 from torchrl_voila.planners import RandomPlanner
@@ -183,8 +184,11 @@ def test_save_load_round_trip_and_damaged_files(tmp_path):
 
 def test_bad_construction_is_rejected():
     nets = (Generator(2, 2, 9, **TINY), Generator(4, 2, 9, **TINY), LikelihoodModel(2, 9, 4, **TINY))
+    class _NoRewards(Tiger):  # a task that does not know its rewards as a function of (s, a, s')
+        reward_and_termination = POMDPModel.reward_and_termination
+
     with pytest.raises(TypeError, match="reward_and_termination"):
-        LearnedPOMDPModel(Tiger(), *nets)
+        LearnedPOMDPModel(_NoRewards(), *nets)
     with pytest.raises(ValueError, match="observation_generator.sample_dim is 3"):
         LearnedPOMDPModel(FloorPositioning(), nets[0], Generator(3, 2, 9, **TINY), nets[2])
     with pytest.raises(ValueError, match="5 actions"):
@@ -342,16 +346,12 @@ def test_transition_temperature_scales_f_t_noise(tmp_path):
             tiny_model(transition_temperature=bad)
 
 def test_vopp_plans_with_the_learned_model():
-    planners = pytest.importorskip("torchrl_voila.planners")
-    if not hasattr(planners, "VOPPPlanner"):
-        pytest.skip("VOPPPlanner is not available yet")
+    from torchrl_voila.planners import VOPPPlanner
+
     model = tiny_model()
     env = make("floor_positioning", seed=0)
-    policy = planners.VOPPPlanner(model, time_budget=0.05, num_simulations=256, num_particles=256, seed=0)
-    try:
-        rollout = env.rollout(2, policy=policy)
-    except NotImplementedError as err:  # continuous observations need VOPP's progressive widening
-        pytest.skip(f"VOPP cannot plan with continuous observations yet: {err}")
+    policy = VOPPPlanner(model, time_budget=0.05, num_simulations=256, num_particles=256, seed=0)
+    rollout = env.rollout(2, policy=policy)  # continuous observations: VOPP's progressive widening
     assert rollout["action"].shape == (2,)
     assert bool(((rollout["action"] >= 0) & (rollout["action"] < 9)).all())
 
@@ -400,8 +400,10 @@ def test_accuracy_benchmark_ranks_with_the_exact_likelihood_and_runs_end_to_end(
     figures = json.loads(out.read_text())
     assert figures["held_out_transitions"] == 600 and figures["true_dynamics_deterministic"] is True
     assert figures["likelihood_auc_exact"] > 0.95
-    assert 0.0 <= figures["likelihood_auc_learned"] <= 1.0 and figures["transition_error_mean"] > 0
-    assert figures["hard_pairs"] >= 0
+    # an untrained likelihood ranks the true states no better than chance, far below the exact one
+    assert figures["likelihood_auc_learned"] < 0.8 < figures["likelihood_auc_exact"]
+    assert figures["transition_error_mean"] > 0 and figures["likelihood_candidates"] == 32
+    assert figures["hard_pairs"] <= 32 * 31  # ordered pairs of distinct candidates
 
 
 def test_stalled_moves_counts_blocked_moves_and_ignores_no_op_actions():
@@ -437,12 +439,13 @@ def test_floor_belief_drift_benchmark_flags_spurious_floor_evidence(tmp_path):
     script = _benchmark_script("floor_belief_drift")
     # 4,000 particles: with a 1 cm sensor fewer leave too few near the truth to keep both floors
     exact = script.belief_drift(FloorPositioning(seed=0), runs=4, steps=6, particles=4000)
-    assert exact["runs_below_0.1"] == 0 and 0.25 < exact["mean_true_floor_probability"] < 0.75
+    # the exact filter stays unsure of the floor (the runs' log-odds near 0, not counts of runs)
+    assert exact["mean_abs_log_odds"] < 2.0 and 0.25 < exact["mean_true_floor_probability"] < 0.75
     # the true dynamics with a likelihood that favours the top floor: after 6 steps the
     # bottom-floor runs (half of them) give their own floor about e^-6 of the mass
     biased = script._Hybrid(FloorPositioning(seed=0), _FloorBiasedLikelihood(seed=0))
     drift = script.belief_drift(biased, runs=4, steps=6, particles=4000)
-    assert drift["runs_below_0.01"] == 2 and drift["mean_abs_log_odds"] > 4.0
+    assert drift["mean_abs_log_odds"] > max(4.0, exact["mean_abs_log_odds"] + 3.0) and drift["runs_below_0.01"] >= 1
     path = tmp_path / "learned_model.pt"
     tiny_model().save(path)
     out = script.main(["--run", str(path), "--runs", "2", "--steps", "2", "--particles", "64",

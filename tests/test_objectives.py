@@ -295,13 +295,19 @@ def test_contrastive_likelihood_ranks_matching_tuples_first(direction):
         optimizer.step()
         history.append(out["loss_likelihood"].item())
     assert mean_of(history, slice(-30, None)) < 0.5 * mean_of(history, slice(0, 10))
-    assert 0.0 <= out["likelihood_accuracy"].item() <= 1.0
     # held-out tuples: matching (diagonal) vs mismatched (off-diagonal)
     test_state, test_action, test_obs = likelihood_data(256, torch.Generator().manual_seed(21))
     with torch.no_grad():
         logits = likelihood.pairwise_logits(test_state, test_action, test_obs)
         diagonal = likelihood(test_state, test_action, test_obs)
+        held_out = loss_fn(TensorDict(next_state=test_state, action=test_action, observation=test_obs,
+                                      batch_size=[256]))
     torch.testing.assert_close(logits.diagonal(), diagonal, atol=1e-5, rtol=1e-5)
+    # the reported accuracy is the share of top-ranked matches in the loss's direction(s), far above chance
+    labels = torch.arange(256)
+    hits = [logits.argmax(0) == labels] + ([logits.argmax(1) == labels] if direction == "both" else [])
+    accuracy = float(torch.cat(hits).float().mean())
+    assert held_out["likelihood_accuracy"].item() == pytest.approx(accuracy) and accuracy > 10 / 256
     off_diagonal = logits[~torch.eye(256, dtype=torch.bool)]
     assert auc(diagonal, off_diagonal) > 0.9
     # what the particle filter needs: for one observation, the true state outranks the others

@@ -264,14 +264,13 @@ def test_voila_collect_train_eval_command_line(tmp_path, capsys):
     code = main(["eval", "--run", str(run), "--episodes", "1", "--budget", "0.01", "--num-particles", "64",
                  "--num-simulations", "64", "--no-progress"])
     out, err = capsys.readouterr()
-    if code == 2 and "progressive widening" in err:
-        pytest.skip(f"VOPP cannot plan with continuous observations yet: {err.strip()}")
     assert code == 0, err
     assert "success" in out and (run / "eval_floor_positioning_0.01s.json").is_file()
     written = json.loads((run / "eval_floor_positioning_0.01s.json").read_text())
     assert (written["rejuvenation_scale"], written["likelihood_exponent"]) == (0.03, 0.3)  # the model's own
     assert (written["observation_check"], written["observation_check_penalty"]) == (0.0, 10.0)
-    assert written["transition_temperature"] == 1.0
+    # FloorPositioning's moves are exact: training recorded temperature 0 with the model, no eval flag
+    assert written["transition_temperature"] == 0.0
     assert written["complete"] and [e["seed"] for e in written["episodes"]] == [0]
     # --resume keeps the episode on file and plays only the missing seed
     eval_args = ["eval", "--run", str(run), "--budget", "0.01", "--num-particles", "64",
@@ -297,7 +296,11 @@ def test_voila_collect_train_eval_command_line(tmp_path, capsys):
                        "--json", str(tmp_path / "leaks.json")]) == 0
     rows = json.loads((tmp_path / "leaks.json").read_text())["rows"]
     assert len(rows) == len(leaks.PUSHES) and all(set(r["teacher"]) == {"0"} for r in rows)
-    assert all(0.0 <= r["teacher"]["0"]["crossed"] <= 1.0 for r in rows)
+    for r in rows:  # shares of the pushes the true model blocks: whole counts of the 20, some in every region
+        blocked = r["blocked_by_the_true_model"] * 20
+        assert blocked == pytest.approx(round(blocked)) and round(blocked) > 0
+        crossed = r["teacher"]["0"]["crossed"] * round(blocked)
+        assert crossed == pytest.approx(round(crossed))
     assert main(["eval", "--run", str(tmp_path / "nowhere")]) == 2
     for flag, bad in (("--likelihood-exponent", "0"), ("--likelihood-exponent", "1.5"), ("--rejuvenation-scale", "-1"),
                       ("--observation-check", "-1"), ("--observation-check-penalty", "-2"),

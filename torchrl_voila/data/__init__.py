@@ -1,6 +1,6 @@
 """Offline data: random-policy collection into replay buffers on disk, spec codecs, atomic writes."""
 from torchrl_voila.data.atomic import atomic_torch_save, atomic_write, atomic_write_json
-from torchrl_voila.data.codec import SpecCodec, flatten_transitions
+from torchrl_voila.data.codec import SpecCodec, StateCodecs, flatten_transitions, state_codecs
 from torchrl_voila.data.collection import (
     TransitionDataError,
     collect_transitions,
@@ -12,6 +12,7 @@ from torchrl_voila.data.samplers import NeighbourhoodSampler
 __all__ = [
     "NeighbourhoodSampler",
     "SpecCodec",
+    "StateCodecs",
     "TransitionDataError",
     "atomic_torch_save",
     "atomic_write",
@@ -20,4 +21,5 @@ __all__ = [
     "flatten_transitions",
     "load_transitions",
     "read_manifest",
+    "state_codecs",
 ]

@@ -2,61 +2,110 @@
 
 Networks learn on flat ``float32[N, D]`` vectors; models speak TensorDicts of specs. A codec
 built from a spec (a :class:`~torchrl.data.Composite` state spec, or a plain tensor spec for
-observations) maps one to the other: :meth:`SpecCodec.encode` concatenates the leaves in the
-spec's key order, each flattened and cast to float; :meth:`SpecCodec.decode` splits a vector
-back, reshapes each leaf, projects it into bounded specs (a learned sample may overshoot a
-wall) and casts it back to the leaf's dtype (integer leaves are rounded).
+observations) maps one to the other: :meth:`SpecCodec.encode` concatenates the leaves, each
+flattened and cast to float in the encoding its kind calls for; :meth:`SpecCodec.decode`
+splits a vector back. The kind of a leaf comes from its spec:
+
+* **categorical** (:class:`~torchrl.data.Categorical` of an integer dtype, e.g. a cell id):
+  one-hot, ``n`` features per element, decoded by argmax. A number would put cell 12 "between"
+  cells 11 and 13, which a diffusion model then interpolates.
+* **bits** (:class:`~torchrl.data.Binary`, or any ``bool`` leaf): one 0/1 feature per element,
+  decoded by thresholding at 0.5.
+* **bitmask** (integer words declared in ``bitmasks``, e.g. Navigation's row masks): each word
+  unpacked to its bits, decoded by threshold and re-packed. Diffusion over a packed integer
+  would be meaningless: neighbouring values differ in unrelated cells.
+* **one-hot** (:class:`~torchrl.data.OneHot`): as is, decoded by argmax.
+* **continuous** (every other leaf): the value itself; decoding projects it into bounded specs
+  (a learned sample may overshoot a wall) and rounds integer leaves.
+
+:func:`state_codecs` builds the two codecs a learned transition needs from a model's leaf
+declarations (:attr:`~torchrl_voila.envs.model.POMDPModel.state_leaf_roles`): the network
+*input* (dynamic leaves, then static ones; derived leaves are left out) and the *target*
+(dynamic leaves only, a prefix of the input).
 """
 from __future__ import annotations
 
 import math
+from typing import Mapping, NamedTuple, Sequence
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Composite, TensorSpec
+from torchrl.data import Binary, Categorical, Composite, OneHot, TensorSpec
 
-__all__ = ["SpecCodec", "flatten_transitions"]
+__all__ = ["SpecCodec", "StateCodecs", "flatten_transitions", "state_codecs"]
+
+#: the roles a problem may declare for a state leaf (every other leaf is dynamic: learned)
+LEAF_ROLES = ("static", "derived")
+
+
+def _leaf_kind(key, leaf: TensorSpec, bitmasks: Mapping) -> tuple[str, int]:
+    """``(kind, features per element)`` of one leaf."""
+    if key in bitmasks:
+        bits = bitmasks[key]
+        if int(bits) != bits or not 1 <= bits <= 62 or leaf.dtype.is_floating_point or leaf.dtype == torch.bool:
+            raise ValueError(f"SpecCodec: bitmask leaf {key!r} needs an integer dtype and 1..62 bits, got "
+                             f"{leaf.dtype} with {bits!r} bits")
+        return "bitmask", int(bits)
+    if isinstance(leaf, OneHot):
+        return "onehot", 1
+    if isinstance(leaf, Binary) or leaf.dtype == torch.bool:
+        return "bits", 1
+    if type(leaf) is Categorical and not leaf.dtype.is_floating_point:  # not MultiCategorical: numeric
+        return "categorical", int(leaf.space.n)
+    return "continuous", 1
 
 
 class SpecCodec:
-    """Flatten a spec's leaves to one float vector per row, and back.
+    """Flatten a spec's leaves to one float vector per row, and back, by the kind of each leaf.
 
     Args:
         spec: a :class:`~torchrl.data.Composite` (possibly nested; encodes TensorDicts) or a
             single tensor spec (encodes tensors), without batch dims.
+        keys: the leaves to encode, in vector order (default: every leaf, in the spec's order).
+        bitmasks: ``{key: bits}`` of integer leaves that are bit masks (encoded as their bits).
 
     Examples:
         >>> import torch
-        >>> from torchrl.data import Bounded, Composite, Unbounded
+        >>> from torchrl.data import Bounded, Categorical, Composite, Unbounded
         >>> spec = Composite(
         ...     position=Bounded(low=torch.zeros(2), high=torch.tensor([2.0, 1.0]), shape=(2,)),
-        ...     velocity=Unbounded(shape=(3,)),
+        ...     cell=Categorical(3, shape=()),
+        ...     rows=Bounded(0, 15, shape=(2,), dtype=torch.int16),
         ... )
-        >>> codec = SpecCodec(spec)
-        >>> codec.dim
-        5
+        >>> codec = SpecCodec(spec, bitmasks={"rows": 4})
+        >>> codec.dim  # 2 continuous + 3 one-hot + 2 words of 4 bits
+        13
         >>> state = spec.rand((4,))
         >>> vec = codec.encode(state)
         >>> vec.shape
-        torch.Size([4, 5])
+        torch.Size([4, 13])
         >>> back = codec.decode(vec)
-        >>> bool((back["position"] == state["position"]).all())
+        >>> all(bool((back[k] == state[k]).all()) for k in ("position", "cell", "rows"))
         True
-        >>> codec.decode(torch.full((1, 5), 9.0))["position"]
-        tensor([[2., 1.]])
+        >>> far = codec.decode(torch.full((1, 13), 9.0))  # projected into the spec
+        >>> far["position"], far["rows"]
+        (tensor([[2., 1.]]), tensor([[15, 15]], dtype=torch.int16))
     """
 
-    def __init__(self, spec: TensorSpec) -> None:
+    def __init__(self, spec: TensorSpec, *, keys: Sequence | None = None, bitmasks: Mapping | None = None) -> None:
         self.spec = spec
         self.is_composite = isinstance(spec, Composite)
+        bitmasks = dict(bitmasks or {})
         if self.is_composite:
-            keys = list(spec.keys(include_nested=True, leaves_only=True))
+            all_keys = list(spec.keys(include_nested=True, leaves_only=True))
+            keys = all_keys if keys is None else list(keys)
+            unknown = [key for key in list(keys) + list(bitmasks) if key not in all_keys]
+            if unknown:
+                raise KeyError(f"SpecCodec: keys {unknown} are not leaves of the spec; its leaves are {all_keys}")
             if not keys:
-                raise ValueError("SpecCodec needs a spec with at least one leaf; got an empty Composite")
+                raise ValueError("SpecCodec needs at least one leaf to encode; got an empty Composite or keys=[]")
             self.leaves = [(key, spec[key]) for key in keys]
         else:
+            if keys is not None or bitmasks:
+                raise ValueError("SpecCodec: keys= and bitmasks= apply to a Composite spec only")
             self.leaves = [(None, spec)]
-        self.sizes = [max(1, math.prod(leaf.shape)) for _, leaf in self.leaves]
+        self.kinds = [_leaf_kind(key, leaf, bitmasks) for key, leaf in self.leaves]
+        self.sizes = [max(1, math.prod(leaf.shape)) * width for (_, leaf), (_, width) in zip(self.leaves, self.kinds)]
         self.dim = sum(self.sizes)
 
     @property
@@ -67,7 +116,7 @@ class SpecCodec:
     def encode(self, value: TensorDictBase | torch.Tensor) -> torch.Tensor:
         """``float32[*batch, dim]`` from a TensorDict (composite spec) or tensor of ``[*batch, *shape]``."""
         parts = []
-        for key, leaf in self.leaves:
+        for (key, leaf), (kind, width) in zip(self.leaves, self.kinds):
             if key is None:
                 if not isinstance(value, torch.Tensor):
                     raise TypeError(f"SpecCodec over a tensor spec encodes tensors, got {type(value).__name__}")
@@ -85,22 +134,40 @@ class SpecCodec:
                     f"SpecCodec.encode: leaf {key!r} has shape {tuple(tensor.shape)}, expected "
                     f"[*batch, {', '.join(map(str, leaf.shape))}]"
                 )
-            # Explicit size, not -1: an empty batch (0 simulations) must encode too.
-            parts.append(tensor.reshape(*batch, math.prod(leaf.shape)).float())
+            # Explicit sizes, not -1: an empty batch (0 simulations) must encode too.
+            flat = tensor.reshape(*batch, math.prod(leaf.shape))
+            if kind == "categorical":
+                flat = torch.nn.functional.one_hot(flat.long(), width)
+            elif kind == "bitmask":
+                shifts = torch.arange(width, device=flat.device)
+                flat = (flat.long().unsqueeze(-1) >> shifts) & 1
+            parts.append(flat.reshape(*batch, math.prod(leaf.shape) * width).float())
         return torch.cat(parts, dim=-1) if len(parts) > 1 else parts[0]
 
     def decode(self, vector: torch.Tensor, *, project: bool = True) -> TensorDict | torch.Tensor:
-        """Inverse of :meth:`encode`; ``project`` clamps leaves into their spec's space."""
+        """Inverse of :meth:`encode`; ``project`` clamps continuous leaves into their spec's space
+        (discrete leaves always decode into it: argmax or threshold)."""
         if vector.shape[-1] != self.dim:
             raise ValueError(f"SpecCodec.decode: vector has last dim {vector.shape[-1]}, expected {self.dim}")
         batch = vector.shape[:-1]
         out = {}
-        for (key, leaf), part in zip(self.leaves, vector.split(self.sizes, dim=-1)):
-            tensor = part.reshape(*batch, *leaf.shape)
-            if not leaf.dtype.is_floating_point:
-                tensor = tensor.round()
-            if project:
-                tensor = _clamp_to_space(tensor, leaf)
+        for (key, leaf), (kind, width), part in zip(self.leaves, self.kinds, vector.split(self.sizes, dim=-1)):
+            if kind == "categorical":
+                tensor = part.reshape(*batch, *leaf.shape, width).argmax(-1)
+            elif kind == "bitmask":
+                bits = (part.reshape(*batch, *leaf.shape, width) > 0.5).long()
+                tensor = (bits << torch.arange(width, device=part.device)).sum(-1)
+            elif kind == "bits":
+                tensor = part.reshape(*batch, *leaf.shape) > 0.5
+            elif kind == "onehot":
+                tensor = part.reshape(*batch, *leaf.shape)
+                tensor = torch.nn.functional.one_hot(tensor.argmax(-1), leaf.shape[-1])
+            else:
+                tensor = part.reshape(*batch, *leaf.shape)
+                if not leaf.dtype.is_floating_point:
+                    tensor = tensor.round()
+                if project:
+                    tensor = _clamp_to_space(tensor, leaf)
             tensor = tensor.to(leaf.dtype)
             if key is None:
                 return tensor
@@ -120,9 +187,62 @@ def _clamp_to_space(tensor: torch.Tensor, leaf: TensorSpec) -> torch.Tensor:
     if low is not None and high is not None:  # Bounded
         return torch.maximum(torch.minimum(tensor, high.to(tensor)), low.to(tensor))
     n = getattr(space, "n", None)
-    if isinstance(n, int):  # Categorical
+    if isinstance(n, int):  # a numeric discrete leaf (MultiCategorical)
         return tensor.clamp(0, n - 1)
     return tensor
+
+
+class StateCodecs(NamedTuple):
+    """The codecs of a learned transition over a model's state (:func:`state_codecs`)."""
+
+    #: network input: dynamic leaves, then static ones (what f_T, f_Z and l are conditioned on)
+    input: SpecCodec
+    #: f_T's sample: the dynamic leaves only, the first ``target.dim`` features of ``input``
+    target: SpecCodec
+    #: leaves a step copies unchanged from ``s`` to ``s'``
+    static_keys: tuple
+    #: leaves the problem recomputes from the others (:meth:`POMDPModel.derive_state`)
+    derived_keys: tuple
+
+
+def state_codecs(model) -> StateCodecs:
+    """The input and target codecs of a learned model of ``model``'s state, from its declarations.
+
+    ``model.state_leaf_roles`` names the leaves that are ``"static"`` (a step never changes
+    them) or ``"derived"`` (a function of the others); every other leaf is dynamic, the
+    transition's to learn. ``model.state_bitmasks`` names the leaves that are bit masks.
+
+    Examples:
+        >>> from torchrl_voila.envs.problems import Navigation
+        >>> codecs = state_codecs(Navigation())
+        >>> codecs.input.dim, codecs.target.dim  # 169 one-hot cells + 2 x 169 map bits; the cell
+        (507, 169)
+        >>> codecs.static_keys, codecs.derived_keys
+        (('occupancy', 'known_obstacles'), ('goal_distance',))
+    """
+    spec = model.state_spec
+    leaves = list(spec.keys(include_nested=True, leaves_only=True))
+    roles = dict(getattr(model, "state_leaf_roles", {}) or {})
+    unknown = [key for key in roles if key not in leaves]
+    bad = {key: role for key, role in roles.items() if role not in LEAF_ROLES}
+    if unknown or bad:
+        raise ValueError(
+            f"{model.name}.state_leaf_roles: {f'keys {unknown} are not state leaves ({leaves}); ' if unknown else ''}"
+            f"{f'roles {bad} are not among {LEAF_ROLES}' if bad else ''}".rstrip("; ")
+        )
+    dynamic = [key for key in leaves if key not in roles]
+    if not dynamic:
+        raise ValueError(f"{model.name}: every state leaf is static or derived; a learned transition has nothing to learn")
+    static = tuple(key for key in leaves if roles.get(key) == "static")
+    derived = tuple(key for key in leaves if roles.get(key) == "derived")
+    bitmasks = dict(getattr(model, "state_bitmasks", {}) or {})
+    bitmasks_used = {key: bits for key, bits in bitmasks.items() if key not in derived}
+    return StateCodecs(
+        input=SpecCodec(spec, keys=dynamic + list(static), bitmasks=bitmasks_used),
+        target=SpecCodec(spec, keys=dynamic, bitmasks={k: b for k, b in bitmasks_used.items() if k in dynamic}),
+        static_keys=static,
+        derived_keys=derived,
+    )
 
 
 def flatten_transitions(
@@ -130,6 +250,7 @@ def flatten_transitions(
     state_codec: SpecCodec,
     observation_codec: SpecCodec,
     *,
+    target_codec: SpecCodec | None = None,
     state_key="state",
     action_key="action",
     next_state_key=("next", "state"),
@@ -140,7 +261,8 @@ def flatten_transitions(
     Returns a TensorDict ``[N]`` with ``state`` and ``next_state`` (``float32[N, S]``),
     ``action`` (``int64[N]``) and ``observation`` (``float32[N, O]``: the observation emitted
     from ``next_state``), the tuples of the transition model ``(s, a, s')`` and of the
-    observation model ``(s', a, o)``.
+    observation model ``(s', a, o)``. With ``target_codec`` (the dynamic leaves,
+    :func:`state_codecs`) it adds ``state_target`` and ``next_target``, what ``f_T`` learns.
 
     Examples:
         >>> import torch
@@ -156,13 +278,14 @@ def flatten_transitions(
     if data.batch_dims != 1:
         data = data.reshape(-1)
     action = data.get(action_key)
-    return TensorDict(
-        {
-            "state": state_codec.encode(data.get(state_key)),
-            "action": action.reshape(data.batch_size).long(),
-            "next_state": state_codec.encode(data.get(next_state_key)),
-            "observation": observation_codec.encode(data.get(observation_key)),
-        },
-        batch_size=data.batch_size,
-        device=data.device,
-    )
+    state, next_state = data.get(state_key), data.get(next_state_key)
+    columns = {
+        "state": state_codec.encode(state),
+        "action": action.reshape(data.batch_size).long(),
+        "next_state": state_codec.encode(next_state),
+        "observation": observation_codec.encode(data.get(observation_key)),
+    }
+    if target_codec is not None:
+        columns["state_target"] = target_codec.encode(state)
+        columns["next_target"] = target_codec.encode(next_state)
+    return TensorDict(columns, batch_size=data.batch_size, device=data.device)

@@ -9,9 +9,12 @@ filter and :class:`~torchrl_voila.envs.POMDPEnv` use it unchanged. Observations 
 as continuous (no ``observation_key``): the planner uses progressive widening.
 
 States and observations cross the networks as flat float vectors
-(:class:`~torchrl_voila.data.SpecCodec` of the task's specs); the networks standardise
-internally with statistics fitted on the training data, which live in their
-``state_dict`` and hence in :meth:`LearnedPOMDPModel.save`'s file.
+(:class:`~torchrl_voila.data.SpecCodec` of the task's specs: categorical leaves one-hot,
+bit masks as bits); the networks standardise internally with statistics fitted on the
+training data, which live in their ``state_dict`` and hence in :meth:`LearnedPOMDPModel.save`'s
+file. Only the task's *dynamic* state leaves are learned (:func:`~torchrl_voila.data.state_codecs`):
+``f_T`` samples them, the *static* ones (maps, rock positions) are copied from ``s`` and the
+*derived* ones are recomputed by the task (:meth:`~torchrl_voila.envs.model.POMDPModel.derive_state`).
 """
 from __future__ import annotations
 
@@ -22,7 +25,7 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
-from torchrl_voila.data.codec import SpecCodec
+from torchrl_voila.data.codec import SpecCodec, state_codecs
 from torchrl_voila.envs.model import POMDPModel
 from torchrl_voila.io.fileformat import (
     CheckpointError,
@@ -70,7 +73,8 @@ class LearnedPOMDPModel(POMDPModel):
             random rollout runs on the *learned* dynamics).
         transition_generator: ``f_T``, called as ``f(cond=s, action, noise) -> s'`` on flat
             vectors in data units (e.g. :class:`~torchrl_voila.modules.Generator`), or
-            ``-> s' - s`` with ``transition_residual=True``.
+            ``-> s' - s`` with ``transition_residual=True``; its sample is the encoding of the
+            dynamic leaves (:attr:`target_codec`, a prefix of :attr:`state_codec`'s vector).
         observation_generator: ``f_Z``, ``f(cond=s', action, noise) -> o``.
         likelihood: ``l(s', a, o) -> logit[N]`` (e.g. :class:`~torchrl_voila.modules.LikelihoodModel`).
         network_kwargs: constructor kwargs of each network (by name), so :meth:`save` can
@@ -158,6 +162,9 @@ class LearnedPOMDPModel(POMDPModel):
         self.discount = self.task_model.discount
         self.max_episode_steps = self.task_model.max_episode_steps
         self.rollout_depth = self.task_model.rollout_depth
+        self.state_leaf_roles = dict(self.task_model.state_leaf_roles)
+        self.state_bitmasks = dict(self.task_model.state_bitmasks)
+        self.deterministic_dynamics = bool(self.task_model.deterministic_dynamics)
         self._build_codecs()
         self.transition_generator = transition_generator.to(device).eval()
         self.observation_generator = observation_generator.to(device).eval()
@@ -191,12 +198,15 @@ class LearnedPOMDPModel(POMDPModel):
         self._check_network_dims()
 
     def _build_codecs(self) -> None:
-        self.state_codec = SpecCodec(self.state_spec)
+        codecs = state_codecs(self.task_model)
+        #: the networks' state input (dynamic, then static leaves) and f_T's sample (dynamic leaves)
+        self.state_codec, self.target_codec = codecs.input, codecs.target
+        self.static_keys, self.derived_keys = codecs.static_keys, codecs.derived_keys
         self.observation_codec = SpecCodec(self.observation_spec)
 
     def _check_network_dims(self) -> None:
         expected = {
-            "transition_generator": ("sample_dim", self.state_codec.dim, "cond_dim", self.state_codec.dim),
+            "transition_generator": ("sample_dim", self.target_codec.dim, "cond_dim", self.state_codec.dim),
             "observation_generator": ("sample_dim", self.observation_codec.dim, "cond_dim", self.state_codec.dim),
             "likelihood": ("obs_dim", self.observation_codec.dim, "state_dim", self.state_codec.dim),
         }
@@ -207,7 +217,7 @@ class LearnedPOMDPModel(POMDPModel):
                     raise ValueError(
                         f"LearnedPOMDPModel: {name}.{attr} is {getattr(net, attr)}, but the task "
                         f"{self.task_model.name} needs {dim} (state dim {self.state_codec.dim}, "
-                        f"observation dim {self.observation_codec.dim})"
+                        f"learned-leaf dim {self.target_codec.dim}, observation dim {self.observation_codec.dim})"
                     )
         num_actions = getattr(self.transition_generator, "num_actions", self.num_actions)
         if num_actions != self.num_actions:
@@ -255,13 +265,13 @@ class LearnedPOMDPModel(POMDPModel):
     def _step(self, state, action, generator):
         n = action.shape[0]
         state_vector = self.state_codec.encode(state)
-        omega_t = self._noise(n, self.state_codec.dim, generator)
+        omega_t = self._noise(n, self.target_codec.dim, generator)
         if self.transition_temperature != 1.0:
             omega_t = omega_t * self.transition_temperature
-        next_vector = self.transition_generator(state_vector, action, omega_t)  # s' = f_T(s, a, omega_T)
-        if self.transition_residual:  # f_T gave the step s' - s
-            next_vector = state_vector + next_vector
-        next_state = self.state_codec.decode(next_vector)
+        sample = self.transition_generator(state_vector, action, omega_t)  # s' = f_T(s, a, omega_T)
+        if self.transition_residual:  # f_T gave the step s' - s (the target is the input's prefix)
+            sample = state_vector[:, : self.target_codec.dim] + sample
+        next_state = self._next_state(state, sample)
         # Condition f_Z on the state actually returned (projected into the state space).
         next_vector = self.state_codec.encode(next_state)
         omega_z = self._noise(n, self.observation_codec.dim, generator)
@@ -277,6 +287,16 @@ class LearnedPOMDPModel(POMDPModel):
             batch_size=[n],
             device=self.device,
         )
+
+    def _next_state(self, state, target_vector: torch.Tensor):
+        """``s'`` from an encoding of its dynamic leaves: decoded into the spec, static leaves
+        copied from ``s`` (bitwise: never learned), derived ones recomputed by the task."""
+        next_state = self.target_codec.decode(target_vector)
+        for key in self.static_keys:
+            next_state.set(key, state.get(key))
+        if self.derived_keys:
+            next_state = self.task_model.derive_state(next_state, previous=state)
+        return next_state
 
     @torch.no_grad()
     def _observation_log_prob(self, next_state, action, observation):
@@ -366,8 +386,10 @@ class LearnedPOMDPModel(POMDPModel):
             b * p, *observation.shape[1:]
         )
         vector = self.state_codec.encode(state)
-        step = self._noise(b * p, self.state_codec.dim, generator) * (self.rejuvenation_scale * self._state_feature_scale())
-        proposal = self.state_codec.decode(vector + step)
+        dim = self.target_codec.dim  # only the dynamic leaves move (the input's prefix)
+        scale = self._state_feature_scale()[:dim]
+        step = self._noise(b * p, dim, generator) * (self.rejuvenation_scale * scale)
+        proposal = self._next_state(state, vector[:, :dim] + step)
         log_ratio = self._observation_log_prob(proposal, flat_action, flat_observation) - self._observation_log_prob(
             state, flat_action, flat_observation
         )
@@ -400,6 +422,7 @@ class LearnedPOMDPModel(POMDPModel):
                 for name in _NETWORKS
             },
             "state_dim": self.state_codec.dim,
+            "transition_dim": self.target_codec.dim,
             "observation_dim": self.observation_codec.dim,
             "num_actions": self.num_actions,
             "problem": self.problem,
@@ -478,11 +501,13 @@ class LearnedPOMDPModel(POMDPModel):
         model = cls(task_model, **networks, network_kwargs=kwargs, problem=problem,
                     transition_residual=residual, **options,
                     device=device, seed=seed)
-        if (model.state_codec.dim, model.observation_codec.dim) != (state["state_dim"], state["observation_dim"]):
+        transition_dim = state.get("transition_dim", state["state_dim"])  # older files learned every leaf
+        if (model.state_codec.dim, model.target_codec.dim, model.observation_codec.dim) != (
+                state["state_dim"], transition_dim, state["observation_dim"]):
             raise ValueError(
-                f"{path} was trained for state dim {state['state_dim']} and observation dim "
-                f"{state['observation_dim']}, but {task_model.name} has {model.state_codec.dim} and "
-                f"{model.observation_codec.dim}"
+                f"{path} was trained for state dim {state['state_dim']} (learned leaves {transition_dim}) and "
+                f"observation dim {state['observation_dim']}, but {task_model.name} has {model.state_codec.dim} "
+                f"({model.target_codec.dim}) and {model.observation_codec.dim}"
             )
         model.checksum = checksum
         return model

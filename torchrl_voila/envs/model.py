@@ -87,6 +87,18 @@ class POMDPModel(PicklableGenerators, abc.ABC):
     #: ``voila collect`` / ``collect_transitions`` use them for collection only, unless told
     #: otherwise; empty when the task's own start already does.
     exploration_kwargs: dict = {}
+    #: How each state leaf behaves under a step, for learned models (key -> role). Leaves not
+    #: named are *dynamic*: a learned transition predicts them. ``"static"``: a step never
+    #: changes the leaf (task data, maps, rock positions), so a learned transition copies it;
+    #: ``"derived"``: a function of the other leaves (a distance field), recomputed by
+    #: :meth:`derive_state` and never learned. Read by :func:`~torchrl_voila.data.state_codecs`.
+    state_leaf_roles: dict = {}
+    #: Integer state leaves that are bit masks (key -> bits per word): learned models see bits.
+    state_bitmasks: dict = {}
+    #: The next state is a function of ``(state, action)`` (noise only in observations, if
+    #: anywhere). Training records it: a learned model of such a problem draws its transition
+    #: at temperature 0 (``LearnedPOMDPModel.transition_temperature``).
+    deterministic_dynamics: bool = False
 
     def __init__(self, *, device: torch.device | str = "cpu", seed: int | None = 0) -> None:
         self.device = torch.device(device)
@@ -262,11 +274,33 @@ class POMDPModel(PicklableGenerators, abc.ABC):
         """The task's reward ``float32[N]`` and termination ``bool[N]`` as known functions of
         ``(state, action, next_state)`` (flat batch ``[N]``).
 
-        Optional: problems that provide it can be learned by
+        Where the reward is random given ``(state, action, next_state)`` (Navigation's blocked
+        move, which looks like a slip to STAY), a problem returns its conditional mean: every
+        expected return is unchanged. Optional: problems that provide it can be learned by
         :class:`~torchrl_voila.envs.learned.LearnedPOMDPModel`, which learns dynamics and
         observations but takes rewards and terminals from the task.
         """
         raise NotImplementedError(f"{self.name} does not expose reward_and_termination")
+
+    def derive_state(self, state: TensorDictBase, previous: TensorDictBase | None = None) -> TensorDictBase:
+        """Recompute the ``"derived"`` leaves of :attr:`state_leaf_roles` from the others.
+
+        ``state`` holds every other leaf; the derived ones are set on it (any batch shape) and
+        it is returned. ``previous`` (same batch, complete) is the state ``state`` was made
+        from: a problem may keep its derived leaves where their inputs are unchanged (a
+        distance field of a map a step did not touch). A learned model calls it after each
+        learned step.
+        """
+        if "derived" not in self.state_leaf_roles.values():
+            return state
+        batch = state.batch_size
+        n = math.prod(batch)
+        out = self._derive_state(state.reshape(n), None if previous is None else previous.reshape(n))
+        return out.reshape(batch)
+
+    def _derive_state(self, state: TensorDict, previous: TensorDict | None) -> TensorDict:
+        derived = [key for key, role in self.state_leaf_roles.items() if role == "derived"]
+        raise NotImplementedError(f"{self.name} declares derived state leaves {derived} but no _derive_state")
 
     def is_success(self, state: TensorDictBase) -> torch.Tensor:
         """Whether reaching ``state`` as a terminal state counts as task success (``bool``).

@@ -144,8 +144,14 @@ def stage_config(config: TrainingConfig, stage: str) -> tuple[dict, str]:
 
 
 # ---------------------------------------------------------------------------- networks
-def build_networks(state_dim: int, observation_dim: int, num_actions: int, config: TrainingConfig) -> dict:
-    """``{name: (network, constructor kwargs)}`` of the five VOiLA networks (untrained)."""
+def build_networks(state_dim: int, observation_dim: int, num_actions: int, config: TrainingConfig,
+                   transition_dim: int | None = None) -> dict:
+    """``{name: (network, constructor kwargs)}`` of the five VOiLA networks (untrained).
+
+    ``state_dim`` is the networks' state input, ``transition_dim`` the part of it the
+    transition samples (the dynamic leaves; default: all of it).
+    """
+    transition_dim = state_dim if transition_dim is None else int(transition_dim)
     from torchrl_voila.modules.networks import Denoiser, Generator, LikelihoodEnsemble, LikelihoodModel
 
     width = dict(hidden_dim=config.hidden_dim, num_layers=config.num_layers)
@@ -155,9 +161,9 @@ def build_networks(state_dim: int, observation_dim: int, num_actions: int, confi
     if config.generator_hidden_dim is not None:
         student["hidden_dim"] = int(config.generator_hidden_dim)
     specs = {
-        "transition_denoiser": (Denoiser, dict(sample_dim=state_dim, **sampler)),
+        "transition_denoiser": (Denoiser, dict(sample_dim=transition_dim, **sampler)),
         "observation_denoiser": (Denoiser, dict(sample_dim=observation_dim, **sampler)),
-        "transition_generator": (Generator, dict(sample_dim=state_dim, **student)),
+        "transition_generator": (Generator, dict(sample_dim=transition_dim, **student)),
         "observation_generator": (Generator, dict(sample_dim=observation_dim, **student)),
         "likelihood": (LikelihoodModel, dict(state_dim=state_dim, obs_dim=observation_dim,
                                              fourier_features=config.likelihood_fourier_features,

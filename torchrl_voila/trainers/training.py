@@ -46,7 +46,7 @@ from typing import Any, Callable
 
 import torch
 
-from torchrl_voila.data.codec import SpecCodec, flatten_transitions
+from torchrl_voila.data.codec import SpecCodec, flatten_transitions, state_codecs
 from torchrl_voila.data.collection import load_transitions, read_manifest
 from torchrl_voila.envs.learned import LearnedPOMDPModel
 from torchrl_voila.envs.registry import make_model
@@ -270,16 +270,20 @@ def _run_stages(data_dir, run, manifest, task_model, stage, config, resume, prog
                 record, on_step):
     """The body of :func:`train_voila`: data, networks, the stages in order, the final model."""
     device = torch.device(config.device)
-    state_codec, observation_codec = SpecCodec(task_model.state_spec), SpecCodec(task_model.observation_spec)
+    codecs = state_codecs(task_model)  # f_T learns the dynamic leaves; static and derived ones are the task's
+    state_codec, observation_codec = codecs.input, SpecCodec(task_model.observation_spec)
     torch.manual_seed(config.seed)
     buffer = load_transitions(data_dir)  # verified against its checksums, mapped read-only
     data_info = {"checksum": buffer.checksum, "num_transitions": len(buffer), "problem": manifest["problem"]}
     # the learning tuples: four float columns derived from the raw rows (the raw data set stays on disk)
-    data = flatten_transitions(buffer.storage[:], state_codec, observation_codec).to(device)
+    data = flatten_transitions(buffer.storage[:], state_codec, observation_codec, target_codec=codecs.target).to(device)
     del buffer
-    # What f_T's diffusion model samples: the step s' - s, or s' itself.
-    data["transition_target"] = data["next_state"] - data["state"] if config.transition_residual else data["next_state"]
-    built = build_networks(state_codec.dim, observation_codec.dim, task_model.num_actions, config)
+    # What f_T's diffusion model samples: the step s' - s of the dynamic leaves, or s' itself.
+    target, now = data.pop("next_target"), data.pop("state_target")
+    data["transition_target"] = target - now if config.transition_residual else target
+    del target, now
+    built = build_networks(state_codec.dim, observation_codec.dim, task_model.num_actions, config,
+                           transition_dim=codecs.target.dim)
     nets = {name: net for name, (net, _) in built.items()}
     network_kwargs = {name: kwargs for name, (_, kwargs) in built.items()}
 
@@ -363,8 +367,12 @@ def _run_stages(data_dir, run, manifest, task_model, stage, config, resume, prog
             network_kwargs={k: network_kwargs[k] for k in ("transition_generator", "observation_generator", "likelihood")},
             problem={"name": manifest["problem"], "kwargs": manifest["problem_kwargs"]},
             transition_residual=config.transition_residual,
+            # the problem's flag, recorded with the model: exact dynamics are drawn at omega = 0
+            transition_temperature=0.0 if task_model.deterministic_dynamics else 1.0,
             device=device,
         )
+        summary["deterministic_dynamics"] = model.deterministic_dynamics
+        summary["transition_temperature"] = model.transition_temperature
         summary["learned_model_checksum"] = model.save(run.dir / "learned_model.pt")
         summary["learned_model"] = str(run.dir / "learned_model.pt")
         if verbose:

@@ -144,6 +144,9 @@ class FloorPositioning(POMDPModel):
     #: them (docs/results.md, "Walls and the filter").
     exploration_kwargs = {"initial_x_range": (0.1, 1.9), "initial_y_range": (0.02, 0.48)}
 
+    #: moves are exact (a blocked move stays put); only the readings are noisy
+    deterministic_dynamics = True
+
     def __init__(
         self,
         step_size: float = 0.05,

@@ -111,6 +111,11 @@ class MARS(POMDPModel):
         [1, 0]
     """
 
+    #: the rock positions are the task's: a step never moves them
+    state_leaf_roles = {"rock_x": "static", "rock_y": "static"}
+    #: moves and samples are exact; only CHECK readings are noisy
+    deterministic_dynamics = True
+
     def __init__(
         self,
         n: int = 20,

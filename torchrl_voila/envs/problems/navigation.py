@@ -239,6 +239,11 @@ class Navigation(POMDPModel):
         torch.Size([1000])
     """
 
+    #: the map never changes within an episode; the distance field is a function of it
+    state_leaf_roles = {"occupancy": "static", "known_obstacles": "static", "goal_distance": "derived"}
+    #: row words of 13 cells (a learned model sees the 169 cell bits)
+    state_bitmasks = {"occupancy": SIZE, "known_obstacles": SIZE}
+
     def __init__(
         self,
         size: int = SIZE,
@@ -415,6 +420,20 @@ class Navigation(POMDPModel):
         )
         return state.reshape(batch)
 
+    def _derive_state(self, state, previous):
+        """``goal_distance`` of each state's map; kept from ``previous`` where the map is the same."""
+        occupancy = state["occupancy"]
+        if previous is None:
+            state.set("goal_distance", goal_distance_field(occupancy))
+            return state
+        goal_distance = previous["goal_distance"]
+        changed = (occupancy != previous["occupancy"]).any(-1).nonzero().squeeze(-1)
+        if changed.numel():  # BFS only over the maps that changed
+            goal_distance = goal_distance.clone()
+            goal_distance[changed] = goal_distance_field(occupancy[changed])
+        state.set("goal_distance", goal_distance)
+        return state
+
     @staticmethod
     def occupancy_grid(state) -> torch.Tensor:
         """The obstacle grid ``bool[..., 13, 13]`` of states (the goal reads as free)."""
@@ -552,11 +571,23 @@ class Navigation(POMDPModel):
 
     # ------------------------------------------------------------------ heuristics
     def reward_and_termination(self, state, action, next_state):
-        raise NotImplementedError(
-            "Navigation's reward is not a function of (state, action, next_state): a commanded "
-            "move into an obstacle that stays put paid -1.0 if it was blocked but -0.1 if noise "
-            "turned it into STAY"
-        )
+        """The reward of ``(s, a, s')`` (its conditional mean where it is random) and reaching the goal.
+
+        Exact everywhere but one case: a commanded move into an obstacle or off the grid leaves
+        ``s' = s`` both when it is blocked (-1.0, w.p. ``1 - action_noise``) and when noise
+        turned it into STAY (-0.1), so there the reward is not a function of ``(s, a, s')``
+        and this returns its mean given them, ``(1 - p)(-1.0) + p(-0.1)``. Expected returns,
+        hence the values a planner estimates, are unchanged by the substitution (the tower
+        property); only the spread of sampled returns shrinks.
+        """
+        move = self._move_table.index_select(0, state["position"] * len(ACTION_DELTAS) + action)
+        target_word = state["occupancy"].gather(1, move[:, 1:2]).squeeze(1)
+        blocked = (((target_word >> move[:, 2]) & 1) | move[:, 3]).bool()  # the commanded move's target
+        reached_goal = next_state["position"] == GOAL_CELL
+        reward = self._reward_table.index_select(0, action + reached_goal * (2 * len(ACTION_DELTAS)))
+        blocked_mean = (1.0 - self.action_noise) * BLOCKED_REWARD + self.action_noise * STEP_REWARD
+        reward = torch.where(blocked & ~reached_goal, torch.full_like(reward, blocked_mean), reward)
+        return reward, reached_goal
 
     def _leaf_value(self, state, depth, generator):
         """VOPP's heuristic: with d the 8-connected BFS distance to the goal over the state's own

@@ -88,6 +88,9 @@ class RockSample(POMDPModel):
         7.3509
     """
 
+    #: moves and samples are exact; only CHECK readings are noisy
+    deterministic_dynamics = True
+
     def __init__(
         self,
         n: int = 7,

@@ -62,25 +62,34 @@ class Tiger(POMDPModel):
         tiger = state["tiger"]
         n = tiger.shape[0]
         opened = action != LISTEN
-        opened_tiger_door = (action == OPEN_LEFT) & (tiger == 0) | (action == OPEN_RIGHT) & (tiger == 1)
-        reward = torch.where(
-            opened, torch.where(opened_tiger_door, -100.0, 10.0), torch.full_like(tiger, -1, dtype=torch.float32)
-        ).float()
         u = torch.rand(2, n, generator=generator, device=self.device)
         next_tiger = torch.where(opened, (u[0] < 0.5).long(), tiger)
         heard_correct = u[1] < self.listen_accuracy
         listen_obs = torch.where(heard_correct, next_tiger, 1 - next_tiger)
         observation = torch.where(opened, (u[1] < 0.5).long(), listen_obs)
+        next_state = TensorDict({"tiger": next_tiger}, batch_size=[n], device=self.device)
+        reward, terminated = self.reward_and_termination(state, action, next_state)
         return TensorDict(
             {
-                "state": TensorDict({"tiger": next_tiger}, batch_size=[n], device=self.device),
+                "state": next_state,
                 "observation": observation,
                 "reward": reward,
-                "terminated": torch.zeros(n, dtype=torch.bool, device=self.device),
+                "terminated": terminated,
             },
             batch_size=[n],
             device=self.device,
         )
+
+    def reward_and_termination(self, state, action, next_state):
+        """-1 for LISTEN, -100 for opening the tiger's door, +10 for the other one: a function
+        of ``(state, action)``. Never terminal (opening a door resets the tiger instead)."""
+        tiger = state["tiger"]
+        opened = action != LISTEN
+        opened_tiger_door = (action == OPEN_LEFT) & (tiger == 0) | (action == OPEN_RIGHT) & (tiger == 1)
+        reward = torch.where(
+            opened, torch.where(opened_tiger_door, -100.0, 10.0), torch.full_like(tiger, -1, dtype=torch.float32)
+        ).float()
+        return reward, torch.zeros_like(opened)
 
     def _observation_log_prob(self, next_state, action, observation):
         correct = observation == next_state["tiger"]
