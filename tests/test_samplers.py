@@ -56,9 +56,12 @@ def test_sampling_is_reproducible_from_the_buffer_generator():
 
 
 def test_small_storages_and_odd_batch_sizes():
-    # fewer candidates than a cluster: the candidates repeat, nearest first
+    # a pool smaller than a batch is raised to the batch: still distinct rows
     batch = line_buffer(NeighbourhoodSampler(cluster_size=8, pool_size=4), n=10, batch_size=8).sample()
-    assert batch.batch_size == torch.Size([8]) and len(batch["index"].unique()) <= 4
+    assert batch.batch_size == torch.Size([8]) and len(batch["index"].unique()) == 8
+    # a storage smaller than a batch cannot give distinct rows: named, not silently repeated
+    with pytest.raises(ValueError, match="8 distinct rows.*holds 5"):
+        line_buffer(NeighbourhoodSampler(cluster_size=4), n=5, batch_size=8).sample()
     # a batch that is not a multiple of the cluster size is cut after the last full cluster
     batch = line_buffer(NeighbourhoodSampler(cluster_size=4, pool_size=1000), batch_size=10).sample()
     assert batch.batch_size == torch.Size([10])
@@ -70,8 +73,31 @@ def test_bad_arguments_are_named():
     with pytest.raises(ValueError, match="pool_size"):
         NeighbourhoodSampler(pool_size=0)
     empty = TensorDictReplayBuffer(storage=LazyTensorStorage(4), sampler=NeighbourhoodSampler(), batch_size=2)
-    with pytest.raises(RuntimeError):
+    with pytest.raises((RuntimeError, ValueError), match="holds 0|empty"):
         empty.sample()
+
+
+@pytest.mark.parametrize("cluster_size, pool_size, batch_size", [(8, 4096, 192), (8, 192, 192), (4, 30, 30),
+                                                                  (1, 64, 64), (5, 1000, 23)])
+def test_the_cluster_sampler_never_repeats_a_row_within_a_batch(cluster_size, pool_size, batch_size):
+    """A repeated row is its own negative (an InfoNCE false negative): the pool is drawn without
+    replacement and clusters never share a row, even where observations tie (few distinct
+    values, as with a discrete sensor) and the pool is exactly one batch."""
+    n = 2000
+    tied = torch.arange(n) % 7  # seven distinct observations: every anchor has hundreds of ties
+    data = TensorDict({"observation": tied.float().unsqueeze(-1), "index": torch.arange(n)}, [n])
+    buffer = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(n), batch_size=batch_size, generator=torch.Generator().manual_seed(0),
+        sampler=NeighbourhoodSampler(cluster_size=cluster_size, pool_size=pool_size),
+    )
+    buffer.extend(data)
+    for _ in range(30):
+        batch = buffer.sample()
+        assert batch.batch_size == (batch_size,) and batch["index"].unique().numel() == batch_size
+    if cluster_size > 1 and pool_size >= 10 * batch_size:  # still clusters: ties share the anchor's observation
+        obs = batch["observation"].squeeze(-1)[: batch_size // cluster_size * cluster_size]
+        clusters = obs.reshape(-1, cluster_size)
+        assert bool((clusters == clusters[:, :1]).all())
 
 
 def mirrored_data(n: int, generator: torch.Generator):
@@ -82,12 +108,12 @@ def mirrored_data(n: int, generator: torch.Generator):
     return torch.stack([x, floor], -1), torch.zeros(n, dtype=torch.long), observation
 
 
-def spurious_evidence_after_training(sampler) -> float:
+def spurious_evidence_after_training(sampler, seed: int = 2) -> float:
     """Mean |l(s, o) - l(mirror(s), o)|: 0 for the true likelihood, which ignores the floor."""
     torch.manual_seed(0)
     state, action, observation = mirrored_data(20_000, torch.Generator().manual_seed(1))
     buffer = TensorDictReplayBuffer(
-        storage=LazyTensorStorage(20_000), sampler=sampler, batch_size=64, generator=torch.Generator().manual_seed(2)
+        storage=LazyTensorStorage(20_000), sampler=sampler, batch_size=64, generator=torch.Generator().manual_seed(seed)
     )
     buffer.extend(TensorDict(next_state=state, action=action, observation=observation, batch_size=[20_000]))
     likelihood = LikelihoodModel(2, 1, 2, hidden_dim=32).fit_normalization(state, observation)
@@ -105,10 +131,15 @@ def spurious_evidence_after_training(sampler) -> float:
         return float((likelihood(test_state, test_action, test_obs) - likelihood(mirror, test_action, test_obs)).abs().mean())
 
 
+@pytest.mark.slow
 def test_clustered_batches_remove_spurious_evidence_between_indistinguishable_states():
     # Uniform batches almost never hold two tuples whose states both explain one observation,
     # so the offset between mirrored states is left to chance; clusters of alike observations
     # hold both floors and make the loss compare them.
-    uniform = spurious_evidence_after_training(NeighbourhoodSampler(cluster_size=1))
-    clustered = spurious_evidence_after_training(NeighbourhoodSampler(cluster_size=8, pool_size=4096))
-    assert clustered < 0.7 * uniform
+    # One 600-step training is noisy (the clustered figure ranged 0.10-1.01 over three batch
+    # seeds), so the medians of three runs are compared.
+    seeds = (2, 3, 4)
+    uniform = [spurious_evidence_after_training(NeighbourhoodSampler(cluster_size=1), seed) for seed in seeds]
+    clustered = [spurious_evidence_after_training(NeighbourhoodSampler(cluster_size=8, pool_size=4096), seed)
+                 for seed in seeds]
+    assert sorted(clustered)[1] < 0.7 * sorted(uniform)[1], (clustered, uniform)

@@ -27,19 +27,24 @@ __all__ = ["NeighbourhoodSampler"]
 class NeighbourhoodSampler(Sampler):
     """Minibatches made of clusters: random anchors, each with its nearest neighbours in ``key``.
 
-    Each minibatch draws ``pool_size`` indices uniformly; its first ``ceil(batch_size /
-    cluster_size)`` entries are anchors, and each anchor brings the ``cluster_size`` pool
-    entries nearest to it (itself included; Euclidean distance after standardising each
-    feature over the pool). Within a cluster the negatives are hard (alike observations);
-    across clusters they are the usual random ones, so the loss keeps learning to reject far
-    states too. ``cluster_size=1`` is uniform sampling. Randomness comes from the replay
-    buffer's generator, so a seeded buffer samples reproducibly.
+    Each minibatch draws ``pool_size`` distinct indices uniformly; its first ``ceil(batch_size /
+    cluster_size)`` entries are anchors, and each anchor in turn claims the ``cluster_size - 1``
+    pool entries nearest to it that no cluster has claimed yet (Euclidean distance after
+    standardising each feature over the pool). So no row appears twice in a minibatch: a
+    duplicate would be its own negative, an InfoNCE false negative. Within a cluster the
+    negatives are hard (alike observations); across clusters they are the usual random ones,
+    so the loss keeps learning to reject far states too. ``cluster_size=1`` is uniform
+    sampling without replacement. Randomness comes from the replay buffer's generator, so a
+    seeded buffer samples reproducibly.
 
     Args:
         key: the entry neighbours are found in (default ``"observation"``).
         cluster_size: entries per anchor (default ``8``).
         pool_size: candidates the neighbours are picked from (default ``4096``; capped at the
-            storage's length): the larger, the closer the neighbours.
+            storage's length, raised to the batch size): the larger, the closer the neighbours.
+
+    Raises:
+        ValueError: the storage holds fewer rows than a batch (distinct rows cannot fill it).
 
     Examples:
         >>> import torch
@@ -54,6 +59,8 @@ class NeighbourhoodSampler(Sampler):
         >>> spread = lambda x: float(x.max() - x.min())
         >>> spread(obs[:4]) < 20 and spread(obs[4:]) < 20  # two tight clusters
         True
+        >>> obs.unique().numel()  # of eight distinct rows
+        8
     """
 
     requires_shared_state = False
@@ -69,26 +76,37 @@ class NeighbourhoodSampler(Sampler):
 
     def sample(self, storage: Storage, batch_size: int) -> tuple[torch.Tensor, dict]:
         length = len(storage)
-        if length == 0:
-            raise RuntimeError("NeighbourhoodSampler: cannot sample from an empty storage")
+        if length < batch_size:
+            raise ValueError(
+                f"NeighbourhoodSampler: a batch of {batch_size} distinct rows needs at least that many; the storage "
+                f"holds {length}. Collect more transitions or lower the likelihood batch size"
+            )
         device = getattr(storage, "device", None)
         gen_device = self._rng.device if self._rng is not None else None
         size = min(self.cluster_size, batch_size)
         num_clusters = -(-batch_size // size)
+        pool_size = max(min(self.pool_size, length), batch_size)
+        # distinct candidates: the first pool_size of a random permutation
+        pool = torch.randperm(length, generator=self._rng, device=gen_device)[:pool_size].to(device)
         if size == 1:
-            return torch.randint(0, length, (batch_size,), generator=self._rng, device=gen_device).to(device), {}
-        pool_size = max(min(self.pool_size, length), num_clusters)
-        pool = torch.randint(0, length, (pool_size,), generator=self._rng, device=gen_device).to(device)
+            return pool[:batch_size], {}
         features = storage.get(pool).get(self.key)
         features = features.reshape(pool_size, -1).float()
-        features = features / features.std(0).clamp_min(1e-6) if pool_size > 1 else features
+        features = features / features.std(0).clamp_min(1e-6)
         distance = torch.cdist(features[:num_clusters], features)  # [clusters, pool]
-        distance[torch.arange(num_clusters), torch.arange(num_clusters)] = -1.0  # the anchor comes first
-        k = min(size, pool_size)
-        nearest = distance.topk(k, dim=1, largest=False).indices  # [clusters, k], nearest first
-        if k < size:  # fewer candidates than a cluster: repeat them, nearest first
-            nearest = nearest.repeat(1, -(-size // k))[:, :size]
-        return pool[nearest.reshape(-1)[:batch_size]], {}
+        claimed = torch.zeros(pool_size, dtype=torch.bool, device=distance.device)
+        claimed[:num_clusters] = True  # every anchor leads its own cluster
+        anchors = torch.arange(num_clusters, device=distance.device)
+        clusters, free = [], pool_size - num_clusters
+        # Greedy, anchor by anchor, so clusters never share a row: a loop over the few clusters
+        # of one minibatch (batch_size / cluster_size), each step one top-k over the pool.
+        for cluster in range(num_clusters):
+            k = min(size - 1, free)
+            nearest = distance[cluster].masked_fill(claimed, float("inf")).topk(k, largest=False).indices
+            claimed[nearest] = True
+            free -= k
+            clusters.append(torch.cat([anchors[cluster : cluster + 1], nearest]))
+        return pool[torch.cat(clusters)[:batch_size]], {}
 
     def _empty(self) -> None:
         pass
