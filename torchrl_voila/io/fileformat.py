@@ -189,10 +189,10 @@ def check_plain_kwargs(kwargs: Any, where: str) -> dict:
     Examples:
         >>> check_plain_kwargs({"hidden_dim": 16, "dims": [1, 2]}, "net")
         {'hidden_dim': 16, 'dims': [1, 2]}
-        >>> check_plain_kwargs({"act": print}, "net")
+        >>> check_plain_kwargs({"act": {"relu"}}, "net")
         Traceback (most recent call last):
         ...
-        torchrl_voila.io.fileformat.CheckpointError: net: constructor argument 'act' is a builtin_function_or_method; only numbers, strings, None and lists of them are allowed
+        torchrl_voila.io.fileformat.CheckpointError: net: constructor argument 'act' is a set; only numbers, strings, None and lists of them are allowed
     """
     if not isinstance(kwargs, dict):
         raise CheckpointError(f"{where}: constructor arguments must be a dict, got {type(kwargs).__name__}")
