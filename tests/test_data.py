@@ -432,3 +432,16 @@ def test_loaded_buffers_are_read_only_views_of_the_files(small_data_set, tmp_pat
     storage["action"][:] = 0
     assert load_transitions(folder).checksum == before
     assert torch.equal(_data(folder)["action"], _data(small_data_set)["action"])
+
+
+def test_collect_takes_a_device_and_refuses_one_it_cannot_use(tmp_path):
+    folder = tmp_path / "ds"
+    summary = collect_transitions("tiger", 64, folder, device="cpu", **SMALL)
+    assert summary["num_transitions"] == 64 and len(load_transitions(folder)) == 64
+    with pytest.raises(ValueError, match="collect_transitions\\(device=...\\): 'gpu' is not a torch device"):
+        collect_transitions("tiger", 64, tmp_path / "other", device="gpu", **SMALL)
+    assert not (tmp_path / "other").exists()  # refused before the folder is touched
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="'cuda' is not available"):
+            collect_transitions("tiger", 64, tmp_path / "other", device="cuda", **SMALL)
+        assert not (tmp_path / "other").exists()

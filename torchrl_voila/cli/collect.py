@@ -37,6 +37,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--envs-per-worker", type=int, default=64, help="batched envs per worker")
     parser.add_argument("--frames-per-batch", type=int, default=4096, help="transitions per committed chunk")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--device", default="cpu",
+                        help="device the envs step on (default cpu); the data set is written from the CPU")
     parser.add_argument("--problem-arg", action="append", metavar="KEY=VALUE", help="problem constructor argument")
     start = parser.add_mutually_exclusive_group()
     start.add_argument("--collect-arg", action="append", metavar="KEY=VALUE",
@@ -76,5 +78,6 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         progress=not args.no_progress,
         backend=backend,
+        device=args.device,
     )
     return 0

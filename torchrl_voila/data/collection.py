@@ -147,11 +147,11 @@ def _key_layout(td: TensorDictBase) -> dict:
 
 
 # ---------------------------------------------------------------------------- collection
-def _env_factory(problem: str, problem_kwargs: dict, envs_per_worker: int, seed: int):
+def _env_factory(problem: str, problem_kwargs: dict, envs_per_worker: int, seed: int, device=None):
     from torchrl_voila.envs.registry import make
 
     return functools.partial(
-        make, problem, batch_size=[envs_per_worker], expose_state=True, seed=seed, **problem_kwargs
+        make, problem, batch_size=[envs_per_worker], expose_state=True, seed=seed, device=device, **problem_kwargs
     )
 
 
@@ -185,11 +185,11 @@ def _build_ray_collector(env_fn, action_spec, backend: RayBackend, num_workers, 
 
 
 def _build_collector(problem, problem_kwargs, envs_per_worker, num_workers, frames_per_batch, total_frames, seed,
-                     backend: RayBackend | None = None):
+                     backend: RayBackend | None = None, device=None):
     from torchrl.collectors import Collector, MultiSyncCollector
     from torchrl.envs.utils import RandomPolicy
 
-    env_fn = _env_factory(problem, problem_kwargs, envs_per_worker, seed)
+    env_fn = _env_factory(problem, problem_kwargs, envs_per_worker, seed, device)
     probe = env_fn()
     policy = RandomPolicy(probe.action_spec)
     if backend is not None:
@@ -255,7 +255,8 @@ def _commit(out_dir: Path, manifest: dict) -> None:
 
 
 def _collect_missing(out_dir, manifest, problem, problem_kwargs, collection_kwargs, num_transitions,
-                     envs_per_worker, num_workers, frames_per_batch, seed, progress, backend=None) -> None:
+                     envs_per_worker, num_workers, frames_per_batch, seed, progress, backend=None,
+                     device=None) -> None:
     """Run a collector segment for the transitions ``manifest`` lacks, committing batch by batch."""
     committed = manifest["num_transitions"]
     missing = num_transitions - committed
@@ -281,10 +282,12 @@ def _collect_missing(out_dir, manifest, problem, problem_kwargs, collection_kwar
         collector = _build_collector(
             problem, {**problem_kwargs, **collection_kwargs}, envs_per_worker, num_workers, frames_per_batch,
             total_frames=-(-missing // frames_per_batch) * frames_per_batch, seed=segment_seed, backend=backend,
+            device=device,
         )
         manifest["num_segments"] = segment + 1
         try:
             for batch in collector:
+                batch = batch.to("cpu")  # the data set lives on disk, written from host memory
                 chunk = _to_transitions(batch, traj_offset, per_worker_ids=backend is not None)[
                     : num_transitions - manifest["num_transitions"]]
                 chunk_layout = _key_layout(chunk)
@@ -327,6 +330,7 @@ def collect_transitions(
     progress: bool = True,
     verbose: bool = True,
     backend: str | RayBackend = "local",
+    device: str | torch.device = "cpu",
 ) -> dict:
     """Collect ``num_transitions`` uniform-random-policy transitions of ``problem`` into ``out_dir``.
 
@@ -360,6 +364,10 @@ def collect_transitions(
         backend: ``"local"``, or ``"ray"`` / a :class:`~torchrl_voila._ray.RayBackend`:
             ``num_workers`` collector actors of TorchRL's ``RayCollector`` on a Ray cluster (each
             reserving the backend's CPUs and GPUs), writing the same format from this process.
+        device: where the envs step (``"cuda"`` for GPU-side problems); batches are moved to
+            the CPU before they are written. A device this build cannot use is refused before
+            the folder is touched. The data depend on the device's random streams, so resume
+            a data set on the device that started it.
 
     Returns:
         The summary dict (also saved as ``out_dir/summary.json``).
@@ -376,6 +384,9 @@ def collect_transitions(
     """
     from torchrl_voila.envs.registry import problem_class
 
+    from torchrl_voila.envs.validation import check_device
+
+    device = check_device(device, "collect_transitions(device=...)")
     ray_backend = resolve_backend(backend)
     if ray_backend is not None:
         # before the folder is touched, and before RayCollector, which would start a default cluster
@@ -416,7 +427,7 @@ def collect_transitions(
             _commit(out_dir, manifest)  # from here on the folder is a (still empty) data set
         disk.recover_storage(out_dir)
         _collect_missing(out_dir, manifest, problem, problem_kwargs, collection_kwargs, num_transitions,
-                         envs_per_worker, num_workers, frames_per_batch, seed, progress, ray_backend)
+                         envs_per_worker, num_workers, frames_per_batch, seed, progress, ray_backend, device)
         summary = summarize_transitions(out_dir, _locked=True)
         atomic_write_json(out_dir / SUMMARY, summary)
     if verbose:
