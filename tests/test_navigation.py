@@ -467,6 +467,70 @@ def test_filter_tracks_the_true_state_with_noise_free_sensing():
     assert at_true.float().mean() > 0.5
 
 
+def _belief_at(model, cell_rc, particles, seed=0):
+    """``[1, P]`` initial belief (no known obstacles) with every particle moved to ``cell_rc``."""
+    belief = model.initial_belief(particles, generator=torch.Generator().manual_seed(seed)).unsqueeze(0)
+    belief["state", "position"] = torch.full((1, particles), cell_rc[0] * 13 + cell_rc[1])
+    return belief
+
+
+def _occupied_fraction(belief, r, c):
+    return float(((belief["state", "occupancy"][0, :, r] >> c) & 1).float().mean())
+
+
+def test_posterior_proposal_draws_newly_sensed_cells_from_their_posterior():
+    q, eps, p = 0.1, 0.03, 20_000
+    model = Navigation(num_known_obstacles=0, rejuvenation_flip_prob=0.0, seed=3)
+    pf = ParticleFilter(model)
+    belief = _belief_at(model, (3, 6), p)
+    bits = torch.zeros(1, 8, dtype=torch.bool)
+    bits[0, N] = bits[0, E] = True
+    gen = torch.Generator().manual_seed(4)
+    after, ess = pf.update(belief, torch.tensor([STAY]), bits, generator=gen)
+    # Same position, eight fresh cells: every particle has the same weight.
+    assert float(ess) == pytest.approx(p, rel=1e-4)
+    seen = q * (1 - eps) / (q * (1 - eps) + (1 - q) * eps)  # p(occupied | bit 1) = 0.78
+    unseen = q * eps / (q * eps + (1 - q) * (1 - eps))  # p(occupied | bit 0) = 0.0034
+    assert _occupied_fraction(after, 2, 6) == pytest.approx(seen, abs=4 * sigma(seen, p))
+    assert _occupied_fraction(after, 3, 7) == pytest.approx(seen, abs=4 * sigma(seen, p))
+    assert _occupied_fraction(after, 4, 6) == pytest.approx(unseen, abs=4 * sigma(unseen, p) + 1e-3)
+    # Cells outside the window keep their prior; the distance field follows the new maps.
+    assert _occupied_fraction(after, 9, 1) == pytest.approx(q, abs=4 * sigma(q, p))
+    state = after["state"][0]
+    assert torch.equal(state["goal_distance"], goal_distance_field(state["occupancy"]))
+    window = unpack_rows(after["sensed"][0, 0])
+    assert window[2:5, 5:8].all() and window[0].all() and int(window.sum()) == 13 + 9
+
+    # The bootstrap proposal targets the same posterior, with far fewer distinct particles.
+    boot = Navigation(num_known_obstacles=0, rejuvenation_flip_prob=0.0, filter_proposal="bootstrap", seed=3)
+    assert "sensed" not in boot.initial_belief(4).keys()
+    b_after, b_ess = ParticleFilter(boot).update(
+        _belief_at(boot, (3, 6), p), torch.tensor([STAY]), bits, generator=torch.Generator().manual_seed(4)
+    )
+    assert float(b_ess) < p / 10
+    assert _occupied_fraction(b_after, 2, 6) == pytest.approx(seen, abs=0.05)
+
+
+def test_posterior_proposal_weighs_a_cell_sensed_before_by_its_bit():
+    """Sensed twice, first as occupied and then as free: the posterior is back at the prior."""
+    q, p = 0.1, 20_000
+    model = Navigation(num_known_obstacles=0, rejuvenation_flip_prob=0.0, seed=5)
+    pf = ParticleFilter(model)
+    gen = torch.Generator().manual_seed(6)
+    bits = torch.zeros(1, 8, dtype=torch.bool)
+    bits[0, N] = True
+    belief, _ = pf.update(_belief_at(model, (3, 6), p), torch.tensor([STAY]), bits, generator=gen)
+    belief, ess = pf.update(belief, torch.tensor([STAY]), torch.zeros(1, 8, dtype=torch.bool), generator=gen)
+    # p(occ | 1, 0) = q (1 - e) e / (q (1 - e) e + (1 - q) e (1 - e)) = q.
+    assert _occupied_fraction(belief, 2, 6) == pytest.approx(q, abs=0.02)
+    assert float(ess) < 0.9 * p  # the second bit was a weight, not a fresh draw
+
+
+def test_filter_proposal_is_checked():
+    with pytest.raises(ValueError, match="filter_proposal"):
+        Navigation(filter_proposal="optimal")
+
+
 def test_seeded_random_planner_rollout():
     def run():
         env = make("navigation", batch_size=[2], seed=0)

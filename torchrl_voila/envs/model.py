@@ -187,9 +187,18 @@ class POMDPModel(PicklableGenerators, abc.ABC):
         state = self._initial_belief(n_tasks * num_particles, per_particle, gen)
         if not isinstance(state, TensorDictBase):
             raise TypeError(f"{self.name}._initial_belief must return a TensorDict, got {type(state)}")
+        memory = self._initial_filter_memory(state)
         return TensorDict(
-            {"state": state}, batch_size=[n_tasks * num_particles], device=self.device
+            {"state": state, **memory}, batch_size=[n_tasks * num_particles], device=self.device
         ).reshape(*batch, num_particles)
+
+    def _initial_filter_memory(self, state: TensorDict) -> dict:
+        """Per-particle leaves a problem's :meth:`propose` keeps beside ``"state"`` (default none).
+
+        They are part of the belief, not of the state: the filter resamples them with their
+        particles, and planners never see them.
+        """
+        return {}
 
     @abc.abstractmethod
     def _initial_belief(self, n: int, task: TensorDict, generator: torch.Generator) -> TensorDict:
@@ -247,6 +256,15 @@ class POMDPModel(PicklableGenerators, abc.ABC):
 
     def _observation_log_prob(self, next_state, action, observation) -> torch.Tensor:
         raise NotImplementedError(f"{self.name} does not provide observation_log_prob")
+
+    def encode_observation(self, observation: torch.Tensor) -> torch.Tensor:
+        """An observation of the real environment in this model's own form (any batch shape).
+
+        The identity here; a learned model of image observations returns its latent
+        (:meth:`LearnedPOMDPModel.encode_observation <torchrl_voila.envs.learned.LearnedPOMDPModel.encode_observation>`).
+        The particle filter and the planner's tree reuse call it on every observation they receive.
+        """
+        return observation
 
     def observation_key(self, observation: torch.Tensor) -> torch.Tensor:
         """Discrete id (``int64``) of each observation; only for discrete-observation models."""
@@ -367,6 +385,42 @@ class POMDPModel(PicklableGenerators, abc.ABC):
 
     def _rejuvenate(self, belief, action, observation, prior, generator):
         return belief
+
+    def propose(
+        self,
+        belief: TensorDictBase,
+        action: torch.Tensor,
+        observation: torch.Tensor,
+        *,
+        generator: torch.Generator | None = None,
+    ) -> TensorDictBase:
+        """The particle filter's proposal: move every particle and weigh it by ``observation``.
+
+        ``belief`` has batch ``[B, P]`` (``"state"`` and any filter memory of
+        :meth:`_initial_filter_memory`), ``action`` ``[B]``, ``observation`` ``[B, *obs]``;
+        inputs are trusted (the filter has checked them). Returns the proposed, not yet
+        resampled belief ``[B, P]`` with two more keys: ``"terminated"`` and ``"log_weight"``
+        (``float32``, the log importance weight; ``-inf`` = impossible).
+
+        The default is the bootstrap proposal: sample ``s' ~ T(s, a)`` and weigh by
+        ``log p(o | s', a)``. A problem that can draw part of ``s'`` from its posterior
+        given ``o`` overrides :meth:`_propose` (see
+        :class:`~torchrl_voila.envs.problems.Navigation`).
+        """
+        return self._propose(belief, action, observation, self._gen(generator))
+
+    def _propose(self, belief, action, observation, generator):
+        b, p = belief.batch_size
+        actions = action.unsqueeze(1).expand(b, p)
+        td = TensorDict({"state": belief["state"], "action": actions}, batch_size=[b, p], device=belief.device)
+        nxt = self.step(td, generator=generator, validate=False)["next"]
+        obs = observation.unsqueeze(1).expand(b, p, *observation.shape[1:])
+        log_w = self.observation_log_prob(nxt["state"], actions, obs, validate=False).float()
+        out = belief.copy()  # filter memory, if any, carried unchanged
+        out.set("state", nxt["state"])
+        out.set("terminated", nxt["terminated"])
+        out.set("log_weight", log_w)
+        return out
 
     # ------------------------------------------------------------------ misc
     def __repr__(self) -> str:

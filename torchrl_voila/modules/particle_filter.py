@@ -1,9 +1,11 @@
-"""Batched bootstrap particle filter over any :class:`~torchrl_voila.envs.POMDPModel`.
+"""Batched particle filter over any :class:`~torchrl_voila.envs.POMDPModel`.
 
-One update for a ``[B, P]`` belief: propagate every particle with ``model.step`` under the
-executed action, weight by ``model.observation_log_prob`` of the real observation (particles
-that reached a terminal state get weight zero: the real episode went on), resample, then
-apply the problem's own rejuvenation. All of it is batched over ``B`` and ``P``.
+One update for a ``[B, P]`` belief: propagate and weigh every particle with the model's
+proposal (:meth:`~torchrl_voila.envs.POMDPModel.propose`; by default the bootstrap one,
+``model.step`` under the executed action, then ``model.observation_log_prob`` of the real
+observation), give zero weight to particles that reached a terminal state (the real episode
+went on), resample (with any per-particle filter memory the model keeps beside the state),
+then apply the problem's own rejuvenation. All of it is batched over ``B`` and ``P``.
 
 Depletion (every weight of a row zero or NaN, i.e. the observation is impossible under all
 particles) never crashes and never yields NaN: the row keeps its non-terminal propagated
@@ -64,7 +66,7 @@ _RESAMPLERS = {"systematic": systematic_resample, "multinomial": multinomial_res
 
 
 class ParticleFilter(TensorDictModuleBase):
-    """Bootstrap particle filter: propagate, weight, resample, rejuvenate.
+    """Particle filter: propose (bootstrap unless the problem does better), weight, resample, rejuvenate.
 
     As a TensorDict module it reads ``belief_key`` (``[B, P]``), ``action_key`` (``[B]``) and
     ``observation_key`` (``[B, *obs]``) and writes the updated belief and ``ess_key``
@@ -147,6 +149,7 @@ class ParticleFilter(TensorDictModuleBase):
         if belief.batch_dims != 2:
             raise POMDPInputError(f"belief must have batch dims [B, P], got {tuple(belief.batch_size)}")
         b, p = belief.batch_size
+        observation = model.encode_observation(observation)  # a learned image model weighs latents
         # Values too (one sync each): the propagation below skips the model's own checks, so
         # an action or a discrete observation out of range would otherwise be filtered as if
         # it were a real one.
@@ -154,18 +157,13 @@ class ParticleFilter(TensorDictModuleBase):
         check_observation(model, observation, torch.Size([b]))
         gen = model._gen(generator)
 
-        td = TensorDict(
-            {"state": belief["state"], "action": action.unsqueeze(1).expand(b, p)},
-            batch_size=[b, p],
-            device=belief.device,
-        )
-        nxt = model.step(td, generator=gen, validate=False)["next"]
-        obs = observation.unsqueeze(1).expand(b, p, *observation.shape[1:])
-        log_w = model.observation_log_prob(nxt["state"], td["action"], obs, validate=False).float()
+        proposal = model.propose(belief, action, observation, generator=gen)
+        terminated = proposal["terminated"]
         # NaN means "impossible" too; neginf must stay -inf (nan_to_num's default would make
         # it finite, and then a depleted row would go unnoticed).
-        log_w = torch.nan_to_num(log_w, nan=-torch.inf, neginf=-torch.inf)
-        log_w = log_w.masked_fill(nxt["terminated"], -torch.inf)
+        log_w = torch.nan_to_num(proposal["log_weight"].float(), nan=-torch.inf, neginf=-torch.inf)
+        log_w = log_w.masked_fill(terminated, -torch.inf)
+        proposal = proposal.exclude("terminated", "log_weight")
 
         # ESS of the real importance weights: 0 for a depleted row, before any fallback.
         ess = effective_sample_size(log_w)
@@ -182,19 +180,18 @@ class ParticleFilter(TensorDictModuleBase):
                 )
                 self._warned = True
             # Uniform over the non-terminal propagated particles, or over all if none is.
-            fallback = torch.where(nxt["terminated"], -torch.inf, 0.0)
+            fallback = torch.where(terminated, -torch.inf, 0.0)
             fallback = torch.where(torch.isfinite(fallback).any(-1, keepdim=True), fallback, 0.0)
             log_w = torch.where(depleted.unsqueeze(-1), fallback, log_w)
 
         weights = torch.softmax(log_w, dim=-1)
         idx = _RESAMPLERS[self.resampling](weights, gen)
         rows = torch.arange(b, device=idx.device).unsqueeze(1)
-        new_state = nxt["state"][rows, idx]
+        new_belief = proposal[rows, idx]
         if depleted.any():
-            all_terminal = depleted & nxt["terminated"].all(-1)
+            all_terminal = depleted & terminated.all(-1)
             if all_terminal.any():
-                new_state[all_terminal] = belief["state"][all_terminal]
-        new_belief = TensorDict({"state": new_state}, batch_size=belief.batch_size, device=belief.device)
+                new_belief[all_terminal] = belief[all_terminal]
 
         if depleted.any() and self.depletion == "prior":
             fresh = model.initial_belief(p, task=task[depleted] if task is not None else None, generator=gen)

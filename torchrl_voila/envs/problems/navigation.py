@@ -202,6 +202,10 @@ def _bernoulli_positions(total: int, prob: float, generator: torch.Generator, de
     return positions[: int(torch.searchsorted(positions, total))]
 
 
+def _log(x: float) -> float:
+    return math.log(x) if x > 0 else -math.inf
+
+
 # ---------------------------------------------------------------------- the model
 class Navigation(POMDPModel):
     """Navigation in a partially known 13x13 map (VOPP's ``unc_navigation``).
@@ -218,6 +222,9 @@ class Navigation(POMDPModel):
         max_episode_steps: truncation length.
         rejuvenation_flip_prob: per-particle, per-cell flip probability of :meth:`rejuvenate`
             (VOPP's ``postprocess_belief_particles``); 0 disables it.
+        filter_proposal: ``"posterior"`` (default) draws each newly sensed unknown cell of a
+            particle from its posterior given the bit (see :meth:`_propose`); ``"bootstrap"``
+            keeps the prior maps and only weighs them (VOPP's filter).
 
     Observations are ``bool[8]`` bits (N, NE, E, SE, S, SW, W, NW); :meth:`observation_key`
     reads them as a binary number with N as the most significant bit (ids 0..255).
@@ -255,6 +262,7 @@ class Navigation(POMDPModel):
         max_episode_steps: int = 60,
         *,
         rejuvenation_flip_prob: float = 0.001,
+        filter_proposal: str = "posterior",
         unreachable_value: float | str = "step_cost",
         device="cpu",
         seed: int | None = 0,
@@ -275,6 +283,9 @@ class Navigation(POMDPModel):
         self.observation_noise = check_probability("Navigation", "observation_noise", observation_noise)
         self.rejuvenation_flip_prob = check_probability("Navigation", "rejuvenation_flip_prob", rejuvenation_flip_prob)
         self.discount = check_discount("Navigation", discount)
+        if filter_proposal not in ("posterior", "bootstrap"):
+            raise ValueError(f"Navigation: filter_proposal must be 'posterior' or 'bootstrap', got {filter_proposal!r}")
+        self.filter_proposal = filter_proposal
         self.max_episode_steps = check_number("Navigation", "max_episode_steps", max_episode_steps, low=1, integer=True)
 
         dev = self.device
@@ -334,6 +345,23 @@ class Navigation(POMDPModel):
         for i, (dr, dc) in enumerate(ACTION_DELTAS[:8]):
             obs_id |= ((windows >> (3 * (dr + 1) + (dc + 1))) & 1) << (7 - i)
         self._window_to_observation = obs_id.to(dev)
+        # The eight neighbours of each cell in observation order (row, column, on the grid),
+        # and the row words of the 3x3 window around it (the neighbours and the cell itself):
+        # the cells a sensing or a move from there reads (the filter's proposal).
+        neighbour_row = row.unsqueeze(1) + deltas[:8, 0]
+        neighbour_col = col.unsqueeze(1) + deltas[:8, 1]
+        on_board = (neighbour_row >= 0) & (neighbour_row < SIZE) & (neighbour_col >= 0) & (neighbour_col < SIZE)
+        self._neighbour_rows = neighbour_row.clamp(0, SIZE - 1).to(dev)
+        self._neighbour_cols = neighbour_col.clamp(0, SIZE - 1).to(torch.int16).to(dev)
+        self._neighbour_on_grid = on_board.to(dev)
+        window = torch.zeros(NUM_CELLS, SIZE, SIZE, dtype=torch.bool)
+        for dr in (-1, 0, 1):
+            for dc in (-1, 0, 1):
+                r, c = row + dr, col + dc
+                ok = (r >= 0) & (r < SIZE) & (c >= 0) & (c < SIZE)
+                window[cells[ok], r[ok], c[ok]] = True
+        self._window_rows = pack_rows(window).to(dev)
+        self._gate_bits = torch.tensor(sum(1 << g for g in GATE_COLUMNS), dtype=torch.int16, device=dev)
         self._id_to_bits = ((torch.arange(256).unsqueeze(1) >> torch.arange(7, -1, -1)) & 1).bool().to(dev)
         # log p(observation | state) depends only on the number of flipped bits.
         flips = ((torch.arange(256).unsqueeze(-1) >> torch.arange(8)) & 1).sum(-1).double()
@@ -484,6 +512,89 @@ class Navigation(POMDPModel):
             batch_size=[n],
             device=dev,
         )
+
+    # ------------------------------------------------------------------ filter proposal
+    def _initial_filter_memory(self, state):
+        # Row 0 counts as sensed from the start: the start cell is drawn among its free
+        # cells, so their values are not independent of the position (and not redrawn).
+        if self.filter_proposal == "bootstrap":
+            return {}
+        sensed = torch.zeros(state.batch_size[0], SIZE, dtype=torch.int16, device=self.device)
+        sensed[:, 0] = ROW_MASK
+        return {"sensed": sensed}
+
+    def _propose(self, belief, action, observation, generator):
+        """Move every particle, then draw each newly sensed unknown cell from its posterior.
+
+        The bootstrap proposal keeps each particle's prior map and weighs it by the 8 bits:
+        every obstacle the robot senses keeps about a tenth of the particles, so a few
+        obstacles along the path leave a handful of distinct maps, often none right. Here an
+        unknown cell that no earlier observation or move of that particle has read (the
+        ``"sensed"`` row words, the filter memory) is still distributed as its prior given
+        everything so far, independently of the rest; so when its bit arrives it is drawn
+        from ``p(occupied | bit)`` and the particle's weight gets the bit's marginal
+        likelihood, which is the same for every such particle. Cells sensed before (and the
+        known obstacles, the wall, the particle's own gate corridor, the goal) are weighed by
+        the bit as before. The result is the exact posterior for the newly sensed cells: the
+        weights then differ only through the position and the cells seen earlier.
+        """
+        if "sensed" not in belief.keys():  # a belief built without the memory: bootstrap
+            return super()._propose(belief, action, observation, generator)
+        b, p = belief.batch_size
+        n = b * p
+        flat = belief.reshape(n)
+        state = flat["state"]
+        actions = action.unsqueeze(1).expand(b, p).reshape(n)
+        nxt = self._step(state, actions, generator)
+        next_state = nxt["state"]
+        next_position = next_state["position"]
+        occupancy = next_state["occupancy"]
+        # The move read its target cell (blocked or not): that value is committed now. (A
+        # STAY's read column is 13, outside the map; an off-grid move marks its own cell.)
+        move = self._move_table.index_select(0, state["position"] * len(ACTION_DELTAS) + actions)
+        target_bit = (torch.ones_like(move[:, 2]) << move[:, 2]).to(torch.int16).unsqueeze(1)
+        read = torch.zeros(n, SIZE, dtype=torch.int16, device=self.device).scatter_(1, move[:, 1:2], target_bit)
+        sensed = flat["sensed"] | read
+        redrawable = self._unknown_eligible_rows & ~next_state["known_obstacles"] & ~sensed
+        gate_open = ~occupancy[:, WALL_ROW] & self._gate_bits  # the particle's own corridor is free
+        redrawable[:, WALL_ROW - 1] &= ~gate_open
+        redrawable[:, WALL_ROW + 1] &= ~gate_open
+
+        rows = self._neighbour_rows.index_select(0, next_position)  # [n, 8]
+        cols = self._neighbour_cols.index_select(0, next_position)
+        on_grid = self._neighbour_on_grid.index_select(0, next_position)
+        occupied = ((occupancy.gather(1, rows) >> cols) & 1).bool() & on_grid  # off-grid reads free
+        redraw = ((redrawable.gather(1, rows) >> cols) & 1).bool() & on_grid
+        bits = observation.bool().unsqueeze(1).expand(b, p, 8).reshape(n, 8)
+        q, eps = self.unknown_obstacle_prob, self.observation_noise
+        evidence = (q * (1.0 - eps), (1.0 - q) * eps)  # p(bit = 1, occupied), p(bit = 1, free)
+        marginal_1, marginal_0 = sum(evidence), 1.0 - sum(evidence)
+        p_occupied = torch.where(bits, evidence[0] / marginal_1, q * eps / marginal_0 if marginal_0 > 0 else 0.0)
+        drawn = torch.rand(n, 8, generator=generator, device=self.device) < p_occupied
+        new_occupied = torch.where(redraw, drawn, occupied)
+        log_bit = torch.where(new_occupied == bits, _log(1.0 - eps), _log(eps))
+        log_marginal = torch.where(bits, _log(marginal_1), _log(marginal_0))
+        log_weight = torch.where(redraw, log_marginal, log_bit).sum(-1)
+
+        toggles = torch.zeros(n, SIZE, dtype=torch.int16, device=self.device)
+        # Distinct cells of one row word have distinct bits, so the sum is their OR.
+        toggles.scatter_add_(1, rows, (new_occupied ^ occupied).to(torch.int16) << cols)
+        changed = toggles.ne(0).any(-1).nonzero().squeeze(1)
+        if changed.numel():
+            # Copies: the step passes the map by reference, shared with the old belief.
+            occupancy = occupancy.clone()
+            occupancy[changed] ^= toggles[changed]
+            goal_distance = next_state["goal_distance"].clone()
+            goal_distance[changed] = goal_distance_field(occupancy[changed])
+            next_state = next_state.copy()
+            next_state.set("occupancy", occupancy)
+            next_state.set("goal_distance", goal_distance)
+        out = flat.copy()
+        out.set("state", next_state)
+        out.set("sensed", sensed | self._window_rows.index_select(0, next_position))
+        out.set("terminated", nxt["terminated"])
+        out.set("log_weight", log_weight.float())
+        return out.reshape(b, p)
 
     # ------------------------------------------------------------------ dynamics
     def _true_observation_id(self, occupancy: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
