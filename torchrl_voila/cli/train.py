@@ -1,5 +1,8 @@
 """``voila train``: train VOiLA's learned model (diffusion -> distill -> likelihood) on a data set.
 
+For image observations an ``autoencoder`` stage runs first and the others learn in its latent
+(``--latent-dim``, 64 by default as in the paper).
+
 Defaults finish in a few minutes on a laptop CPU; ``--large`` selects wider networks and ten
 times the steps (GPU scale; the paper states no training hyperparameters). Interrupted runs
 resume from their checkpoints when rerun with the same ``--out``::
@@ -14,7 +17,8 @@ import dataclasses
 
 __all__ = ["configure", "run", "config_from_args"]
 
-_STAGE_CHOICES = ("all", "diffusion", "distill", "likelihood")
+_STAGE_CHOICES = ("all", "autoencoder", "diffusion", "distill", "likelihood")
+_STAGE_STEPS = _STAGE_CHOICES[1:]
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -26,9 +30,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stage", default="all", choices=_STAGE_CHOICES)
     parser.add_argument("--steps", type=int, default=None, help="optimizer steps of every selected stage")
     parser.add_argument("--large", action="store_true", help="GPU-scale preset (width 256, larger batches, 4x the steps)")
-    for stage in ("diffusion", "distill", "likelihood"):
+    for stage in _STAGE_STEPS:
         parser.add_argument(f"--{stage}-steps", type=int, default=None,
-                            help=f"steps of the {stage} stage (default {getattr(defaults, f'{stage}_steps')})")
+                            help=f"steps of the {stage} stage (default {getattr(defaults, f'{stage}_steps')})"
+                                 + (" (image observations only)" if stage == "autoencoder" else ""))
     for field, kind in (("batch_size", int), ("likelihood_batch_size", int), ("likelihood_cluster_size", int),
                         ("likelihood_neighbour_pool", int), ("likelihood_fourier_features", int),
                         ("likelihood_fourier_scale", float), ("likelihood_ensemble", int),
@@ -37,9 +42,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         ("lr_schedule", str), ("lr_final_fraction", float),
                         ("hidden_dim", int), ("num_layers", int), ("num_ode_steps", int),
                         ("distill_noise_draws", int), ("checkpoint_every", int), ("log_every", int),
-                        ("seed", int)):
-        parser.add_argument("--" + field.replace("_", "-"), type=kind, default=None,
-                            help=f"default {getattr(defaults, field)}")
+                        ("seed", int), ("autoencoder_batch_size", int), ("latent_dim", int),
+                        ("autoencoder_channels", str)):
+        default = getattr(defaults, field)
+        shown = ",".join(map(str, default)) if isinstance(default, tuple) else default  # channels: "32,64,128"
+        parser.add_argument("--" + field.replace("_", "-"), type=kind, default=None, help=f"default {shown}")
     parser.add_argument("--device", default=None, help="cpu (default) or cuda")
     parser.add_argument("--threads", type=int, default=None,
                         help="torch CPU threads (default: torch's; 1 is fastest on a busy shared CPU)")
@@ -54,12 +61,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def config_from_args(args: argparse.Namespace):
     """The :class:`~torchrl_voila.trainers.training.TrainingConfig` an argument namespace asks for."""
-    from torchrl_voila.trainers.training import STAGES, TrainingConfig
+    from torchrl_voila.trainers.training import TrainingConfig
 
     config = TrainingConfig.large() if args.large else TrainingConfig()
     overrides = {}
-    if args.steps is not None:
-        for stage in STAGES if args.stage == "all" else (args.stage,):
+    if args.steps is not None:  # a problem without images ignores autoencoder_steps
+        for stage in _STAGE_STEPS if args.stage == "all" else (args.stage,):
             overrides[f"{stage}_steps"] = args.steps
     for field in [f.name for f in dataclasses.fields(TrainingConfig)]:
         value = getattr(args, field, None)
@@ -71,7 +78,7 @@ def config_from_args(args: argparse.Namespace):
 def _checked_config(args: argparse.Namespace):
     """:func:`config_from_args`, validated, with errors naming the flag rather than the field."""
     flags = [("--steps", args.steps)] + [(f"--{stage}-steps", getattr(args, f"{stage}_steps"))
-                                         for stage in ("diffusion", "distill", "likelihood")]
+                                         for stage in _STAGE_STEPS]
     for flag, value in flags:
         if value is not None and value < 1:  # 0 steps would train nothing and then report "not trained"
             raise ValueError(f"{flag} must be >= 1, got {value}")

@@ -8,6 +8,15 @@ model*). Because it is a :class:`~torchrl_voila.envs.model.POMDPModel`, VOPP, th
 filter and :class:`~torchrl_voila.envs.POMDPEnv` use it unchanged. Observations are treated
 as continuous (no ``observation_key``): the planner uses progressive widening.
 
+Image observations (``uint8 [C, H, W]``) are learned in the latent of a frozen
+:class:`~torchrl_voila.modules.ImageEncoder` (the ``autoencoder`` training stage), given as
+``observation_encoder``: :attr:`~LearnedPOMDPModel.observation_spec` is then that latent
+(``float32 [latent_dim]``), ``f_Z`` samples latents for the planner's tree, the likelihood
+scores latents, and a real camera frame is encoded by the same encoder where it enters
+(:meth:`~LearnedPOMDPModel.encode_observation`: the particle filter's update, the planner's
+tree reuse, and :meth:`~LearnedPOMDPModel.observation_log_prob` or
+:meth:`~LearnedPOMDPModel.rejuvenate` called with frames).
+
 States and observations cross the networks as flat float vectors
 (:class:`~torchrl_voila.data.SpecCodec` of the task's specs: categorical leaves one-hot,
 bit masks as bits); the networks standardise internally with statistics fitted on the
@@ -24,6 +33,7 @@ from typing import Any
 import torch
 from tensordict import TensorDict
 from torch import nn
+from torchrl.data import Unbounded
 
 from torchrl_voila.data.codec import SpecCodec, state_codecs
 from torchrl_voila.envs.model import POMDPModel
@@ -35,7 +45,7 @@ from torchrl_voila.io.fileformat import (
     save_checkpoint,
 )
 
-__all__ = ["LearnedPOMDPModel", "INFERENCE_OPTIONS", "NETWORK_CLASSES"]
+__all__ = ["LearnedPOMDPModel", "INFERENCE_OPTIONS", "NETWORK_CLASSES", "latent_observation_spec"]
 
 #: The constructor options that shape how the trained networks are used: how the model draws
 #: transitions and how it weighs and moves particles (saved with the model;
@@ -44,13 +54,26 @@ INFERENCE_OPTIONS = ("rejuvenation_scale", "likelihood_exponent", "observation_c
                      "transition_temperature")
 
 _NETWORKS = ("transition_generator", "observation_generator", "likelihood")
+#: saved only when the model has it (image observations)
+_ENCODER = "observation_encoder"
 _KIND = "learned_model"
 
 
 #: The only classes a saved model's networks may be built from (looked up in
 #: :data:`NETWORK_PACKAGE` by name, never imported from a path the file names).
-NETWORK_CLASSES = ("Generator", "Denoiser", "LikelihoodModel", "LikelihoodEnsemble")
+NETWORK_CLASSES = ("Generator", "Denoiser", "LikelihoodModel", "LikelihoodEnsemble", "ImageEncoder")
 NETWORK_PACKAGE = "torchrl_voila.modules"
+
+
+def latent_observation_spec(encoder: nn.Module, device=None) -> Unbounded:
+    """The spec of an image encoder's latent: ``float32 [encoder.latent_dim]``, unbounded.
+
+    Examples:
+        >>> from torchrl_voila.modules import ImageEncoder
+        >>> latent_observation_spec(ImageEncoder((3, 8, 8), 16, channels=(4,))).shape
+        torch.Size([16])
+    """
+    return Unbounded(shape=(int(encoder.latent_dim),), dtype=torch.float32, device=device)
 
 
 def _class_name(module: nn.Module, name: str) -> str:
@@ -61,6 +84,22 @@ def _class_name(module: nn.Module, name: str) -> str:
             f"{name} is a {cls.__module__}.{cls.__qualname__}, which load would refuse to build"
         )
     return cls.__name__
+
+
+def _rebuild_network(saved: dict, name: str, where: str) -> tuple[nn.Module, dict]:
+    """``(network, kwargs)`` of entry ``name`` of a saved model's networks, built from the allow-list."""
+    entry = saved.get(name)
+    if not isinstance(entry, dict) or not isinstance(entry.get("state_dict"), dict):
+        raise CheckpointError(f"{where} is missing from the file")
+    # the allow-list and the plain arguments are checked before any import or call
+    net_cls = resolve_network_class(entry.get("class"), NETWORK_CLASSES, NETWORK_PACKAGE, where)
+    net_kwargs = check_plain_kwargs(entry.get("kwargs", {}), where)
+    try:
+        net = net_cls(**net_kwargs)
+        net.load_state_dict(entry["state_dict"])
+    except Exception as exc:  # noqa: BLE001 - report which network does not fit
+        raise CheckpointError(f"{where}: cannot rebuild it as {net_cls.__name__}: {exc}") from exc
+    return net, net_kwargs
 
 
 class LearnedPOMDPModel(POMDPModel):
@@ -77,6 +116,9 @@ class LearnedPOMDPModel(POMDPModel):
             dynamic leaves (:attr:`target_codec`, a prefix of :attr:`state_codec`'s vector).
         observation_generator: ``f_Z``, ``f(cond=s', action, noise) -> o``.
         likelihood: ``l(s', a, o) -> logit[N]`` (e.g. :class:`~torchrl_voila.modules.LikelihoodModel`).
+        observation_encoder: for a task with image observations, the frozen
+            :class:`~torchrl_voila.modules.ImageEncoder` whose latent ``f_Z`` and ``l`` were
+            trained in (``None``: they work on the task's observations). See the module docstring.
         network_kwargs: constructor kwargs of each network (by name), so :meth:`save` can
             rebuild them; the trainer fills it in.
         problem: ``{"name": ..., "kwargs": {...}}`` of the task (lets :meth:`load` rebuild it).
@@ -131,6 +173,7 @@ class LearnedPOMDPModel(POMDPModel):
         observation_generator: nn.Module,
         likelihood: nn.Module,
         *,
+        observation_encoder: nn.Module | None = None,
         network_kwargs: dict[str, dict] | None = None,
         problem: dict | None = None,
         transition_residual: bool = False,
@@ -157,7 +200,19 @@ class LearnedPOMDPModel(POMDPModel):
         self.task_model = task_model.to(device)
         self.state_spec = self.task_model.state_spec
         self.action_spec = self.task_model.action_spec
-        self.observation_spec = self.task_model.observation_spec
+        #: what the real env emits; the model's :attr:`observation_spec` is the latent for images
+        self.raw_observation_spec = self.task_model.observation_spec
+        self.observation_encoder = None
+        if observation_encoder is not None:
+            shape = getattr(observation_encoder, "image_shape", None)
+            if shape is None or tuple(shape) != tuple(self.raw_observation_spec.shape):
+                raise ValueError(
+                    f"LearnedPOMDPModel: observation_encoder reads images of shape {shape}, but {task_model.name} "
+                    f"observes {tuple(self.raw_observation_spec.shape)}"
+                )
+            self.observation_encoder = observation_encoder.to(device).eval().requires_grad_(False)
+        self.observation_spec = (self.raw_observation_spec if observation_encoder is None
+                                 else latent_observation_spec(observation_encoder, device))
         self.task_spec = self.task_model.task_spec
         self.discount = self.task_model.discount
         self.max_episode_steps = self.task_model.max_episode_steps
@@ -255,6 +310,32 @@ class LearnedPOMDPModel(POMDPModel):
             # The task has no heuristic of its own: roll out on the learned dynamics.
             return super()._leaf_value(state, depth, generator)
         return self.task_model._leaf_value(state, depth, generator)
+
+    # ------------------------------------------------------------------ observations
+    def encode_observation(self, observation: torch.Tensor) -> torch.Tensor:
+        """A real observation in the model's own form: camera frames ``uint8 [*B, C, H, W]``
+        become latents ``float32 [*B, latent_dim]`` (the frozen encoder); latents, and every
+        observation of a model without an encoder, are returned as they are."""
+        if self.observation_encoder is None or not self._is_raw_observation(observation):
+            return observation
+        with torch.no_grad():
+            return self.observation_encoder(observation.to(self.device)).float()
+
+    def _is_raw_observation(self, observation) -> bool:
+        # a frame has the camera's dtype (uint8) and trailing shape; a latent is float [..., latent_dim]
+        raw, event = self.raw_observation_spec, len(self.raw_observation_spec.shape)
+        return (isinstance(observation, torch.Tensor) and observation.dtype == raw.dtype
+                and observation.ndim >= event and observation.shape[observation.ndim - event:] == raw.shape)
+
+    def observation_log_prob(self, next_state, action, observation, *, validate=None):
+        """As for every model; with an image encoder, ``observation`` may be frames (encoded
+        here, one per row: the particle filter encodes its one frame first) or latents."""
+        return super().observation_log_prob(next_state, action, self.encode_observation(observation), validate=validate)
+
+    def rejuvenate(self, belief, action, observation, *, prior=None, generator=None):
+        """As for every model; ``observation`` may be frames or latents (see :meth:`observation_log_prob`)."""
+        return super().rejuvenate(belief, action, self.encode_observation(observation), prior=prior,
+                                  generator=generator)
 
     # ------------------------------------------------------------------ learned parts
     def _noise(self, n: int, dim: int, generator: torch.Generator) -> torch.Tensor:
@@ -406,7 +487,8 @@ class LearnedPOMDPModel(POMDPModel):
     # ------------------------------------------------------------------ persistence
     def state_dict(self) -> dict[str, Any]:
         """Everything :meth:`load` needs: network classes, kwargs and weights, dims, problem."""
-        missing = [name for name in _NETWORKS if name not in self.network_kwargs]
+        names = self._saved_networks()
+        missing = [name for name in names if name not in self.network_kwargs]
         if missing:
             raise ValueError(
                 f"LearnedPOMDPModel cannot be saved without the constructor kwargs of {missing}: "
@@ -419,7 +501,7 @@ class LearnedPOMDPModel(POMDPModel):
                     "kwargs": self.network_kwargs[name],
                     "state_dict": {k: v.detach().cpu() for k, v in getattr(self, name).state_dict().items()},
                 }
-                for name in _NETWORKS
+                for name in names
             },
             "state_dim": self.state_codec.dim,
             "transition_dim": self.target_codec.dim,
@@ -430,6 +512,9 @@ class LearnedPOMDPModel(POMDPModel):
             **{name: getattr(self, name) for name in INFERENCE_OPTIONS},
         }
 
+    def _saved_networks(self) -> tuple[str, ...]:
+        return _NETWORKS + ((_ENCODER,) if self.observation_encoder is not None else ())
+
     def save(self, path: str | os.PathLike) -> str:
         """Write the model atomically to ``path``, sealed with a checksum (restore with :meth:`load`).
 
@@ -437,6 +522,22 @@ class LearnedPOMDPModel(POMDPModel):
         """
         self.checksum = save_checkpoint(path, self.state_dict(), kind=_KIND)
         return self.checksum
+
+    @staticmethod
+    def load_observation_encoder(path: str | os.PathLike, device=None) -> nn.Module:
+        """The frozen image encoder of a model saved by :meth:`save` (checked as :meth:`load`
+        checks every network), without building the model; for an env transform
+        (:class:`~torchrl_voila.envs.ImageEncoderTransform`) or another learner that shares it.
+
+        Raises :class:`~torchrl_voila.io.CheckpointError` when the file holds no encoder (a
+        model of a problem without image observations).
+        """
+        state, _ = read_checkpoint(path, kind=_KIND)
+        saved = state.get("networks") if isinstance(state.get("networks"), dict) else {}
+        if _ENCODER not in saved:
+            raise CheckpointError(f"{path} holds no {_ENCODER}: it is a model of a problem without image observations")
+        encoder, _ = _rebuild_network(saved, _ENCODER, f"{path}: network {_ENCODER!r}")
+        return encoder.to(device if device is not None else "cpu").eval().requires_grad_(False)
 
     @classmethod
     def load(
@@ -454,7 +555,8 @@ class LearnedPOMDPModel(POMDPModel):
         ``inference_options`` (any of :data:`INFERENCE_OPTIONS`; ``None`` keeps the file's value)
         override the saved ones; a file older than an option gets the constructor's default.
         The file is untrusted: it is read without unpickling objects, its checksum is verified,
-        and its networks are built only from :data:`NETWORK_CLASSES` with plain-value arguments,
+        and its networks (an image model's encoder too) are built only from
+        :data:`NETWORK_CLASSES` with plain-value arguments,
         checked before anything is imported or called. A damaged or crafted file raises
         :class:`~torchrl_voila.io.CheckpointError` naming it. The returned model's
         :attr:`checksum` identifies the file's content (``voila eval`` records it).
@@ -476,20 +578,9 @@ class LearnedPOMDPModel(POMDPModel):
         if device is not None:
             task_model = task_model.to(device)
         networks, kwargs = {}, {}
-        for name in _NETWORKS:
-            where = f"{path}: network {name!r}"
-            entry = state.get("networks", {}).get(name) if isinstance(state.get("networks"), dict) else None
-            if not isinstance(entry, dict) or not isinstance(entry.get("state_dict"), dict):
-                raise CheckpointError(f"{where} is missing from the file")
-            # the allow-list and the plain arguments are checked before any import or call
-            net_cls = resolve_network_class(entry.get("class"), NETWORK_CLASSES, NETWORK_PACKAGE, where)
-            net_kwargs = check_plain_kwargs(entry.get("kwargs", {}), where)
-            try:
-                net = net_cls(**net_kwargs)
-                net.load_state_dict(entry["state_dict"])
-            except Exception as exc:  # noqa: BLE001 - report which network does not fit
-                raise CheckpointError(f"{where}: cannot rebuild it as {net_cls.__name__}: {exc}") from exc
-            networks[name], kwargs[name] = net, net_kwargs
+        saved = state.get("networks") if isinstance(state.get("networks"), dict) else {}
+        for name in _NETWORKS + ((_ENCODER,) if _ENCODER in saved else ()):
+            networks[name], kwargs[name] = _rebuild_network(saved, name, f"{path}: network {name!r}")
         # Inference options: the caller's, else the file's; a file older than an option gets the
         # constructor's default (one place for it).
         options = {name: state[name] for name in INFERENCE_OPTIONS if name in state}

@@ -16,7 +16,22 @@ from torch import nn
 
 from torchrl_voila.envs.validation import POMDPInputError
 
-__all__ = ["ImageAutoencoder", "ImageDecoder", "ImageEncoder"]
+__all__ = ["ImageAutoencoder", "ImageDecoder", "ImageEncoder", "image_shape_of"]
+
+
+def image_shape_of(spec) -> tuple[int, int, int] | None:
+    """``(C, H, W)`` of an image observation spec (``uint8 [C, H, W]``, what MuJoCo renders), else ``None``.
+
+    Examples:
+        >>> from torchrl.data import Bounded, Unbounded
+        >>> image_shape_of(Bounded(0, 255, shape=(3, 32, 32), dtype=torch.uint8))
+        (3, 32, 32)
+        >>> image_shape_of(Unbounded(shape=(4,))) is None
+        True
+    """
+    if spec is not None and spec.dtype == torch.uint8 and len(spec.shape) == 3:
+        return tuple(int(x) for x in spec.shape)
+    return None
 
 
 def _as_float_chw(images: torch.Tensor, image_shape: tuple[int, int, int]) -> tuple[torch.Tensor, torch.Size]:
@@ -42,11 +57,16 @@ def _as_float_chw(images: torch.Tensor, image_shape: tuple[int, int, int]) -> tu
 
 
 class ImageEncoder(nn.Module):
-    """Strided convolutions (each halves H and W) then a linear map to the latent."""
+    """Strided convolutions (each halves H and W) then a linear map to the latent.
+
+    ``image_shape``, ``latent_dim`` and ``channels`` are kept as attributes: they are the
+    constructor arguments a saved model rebuilds it from.
+    """
 
     def __init__(self, image_shape: tuple[int, int, int], latent_dim: int, channels: Sequence[int]) -> None:
         super().__init__()
-        self.image_shape = image_shape
+        image_shape = tuple(int(x) for x in image_shape)  # a loaded file holds lists
+        self.image_shape, self.latent_dim, self.channels = image_shape, int(latent_dim), tuple(int(x) for x in channels)
         c, h, w = image_shape
         layers: list[nn.Module] = []
         previous = c
@@ -61,6 +81,19 @@ class ImageEncoder(nn.Module):
         flat, batch = _as_float_chw(images, self.image_shape)
         latent = self.to_latent(self.features(flat))
         return latent.reshape(*batch, latent.shape[-1])
+
+    def constructor_kwargs(self) -> dict:
+        """The plain-value arguments that rebuild this encoder (what a saved model records)."""
+        return {"image_shape": list(self.image_shape), "latent_dim": self.latent_dim, "channels": list(self.channels)}
+
+    @torch.no_grad()
+    def encode_in_chunks(self, images: torch.Tensor, chunk: int = 4096, device=None) -> torch.Tensor:
+        """``float32[N, latent_dim]`` of ``N`` images, ``chunk`` at a time (a data set's worth
+        of images need not fit in memory as floats; a memory-mapped ``uint8`` tensor is read
+        one chunk at a time), computed on ``device`` (default: the encoder's)."""
+        device = next(self.parameters()).device if device is None else torch.device(device)
+        parts = [self(images[i:i + chunk].to(device)) for i in range(0, images.shape[0], chunk)]
+        return torch.cat(parts) if parts else torch.zeros(0, self.latent_dim, device=device)
 
 
 class ImageDecoder(nn.Module):

@@ -5,12 +5,17 @@ import dataclasses
 import hashlib
 import json
 
-__all__ = ["STAGES", "STAGE_NETWORKS", "ARCHITECTURE_FIELDS", "STAGE_FIELDS", "TrainingConfig", "build_networks",
-           "stage_config"]
+__all__ = ["STAGES", "IMAGE_STAGE", "STAGE_NETWORKS", "ARCHITECTURE_FIELDS", "STAGE_FIELDS", "TrainingConfig",
+           "build_autoencoder", "build_networks", "stage_config", "stages_for"]
 
+#: The stages of every problem, in order.
 STAGES = ("diffusion", "distill", "likelihood")
+#: The stage run first when the observation is an image (``uint8 [C, H, W]``): the other
+#: stages then learn in its latent (:func:`stages_for`).
+IMAGE_STAGE = "autoencoder"
 #: Networks trained by each stage.
 STAGE_NETWORKS = {
+    "autoencoder": ("autoencoder",),
     "diffusion": ("transition_denoiser", "observation_denoiser"),
     "distill": ("transition_generator", "observation_generator"),
     "likelihood": ("likelihood",),
@@ -28,6 +33,8 @@ _SAMPLER = ("batch_size", "transition_residual", "sampler_fourier_features", "sa
 #: Step counts are not among them (a larger count continues a stage), nor are ``device``,
 #: ``checkpoint_every`` and ``log_every``.
 STAGE_FIELDS = {
+    "autoencoder": ("seed", "learning_rate", "lr_schedule", "lr_final_fraction", "grad_clip", "autoencoder_batch_size",
+                    "latent_dim", "autoencoder_channels"),
     "diffusion": _OPTIMISATION + _SAMPLER,
     "distill": _OPTIMISATION + _SAMPLER + ("generator_hidden_dim", "num_ode_steps", "distill_noise_draws"),
     "likelihood": _OPTIMISATION + ("likelihood_batch_size", "likelihood_cluster_size", "likelihood_neighbour_pool",
@@ -49,6 +56,13 @@ class TrainingConfig:
     #: of them crossed at 20,000 steps, 0-8 % at 80,000; benchmarks/floor_wall_leaks.py)
     distill_steps: int = 80_000
     likelihood_steps: int = 9000
+    #: the image autoencoder (image problems only; see :func:`stages_for`)
+    autoencoder_steps: int = 4000
+    autoencoder_batch_size: int = 64
+    #: the image latent the other stages learn in (64 in the paper)
+    latent_dim: int = 64
+    #: widths of the encoder's strided convolutions (each halves the image; the decoder mirrors them)
+    autoencoder_channels: tuple = (32, 64, 128)
     batch_size: int = 256
     #: in-batch InfoNCE scores an N x N matrix: cost grows ~N^2 (256 is ~20x slower than 64 on CPU)
     likelihood_batch_size: int = 64
@@ -107,11 +121,23 @@ class TrainingConfig:
         return int(getattr(self, f"{stage}_steps"))
 
     def validate(self) -> "TrainingConfig":
-        for field in ("diffusion_steps", "distill_steps", "likelihood_steps", "distill_noise_draws",
-                      "sampler_fourier_features", "likelihood_fourier_features"):
+        channels = self.autoencoder_channels
+        if isinstance(channels, str):  # a command line's "32,64,128"
+            channels = [part for part in channels.replace(" ", "").split(",") if part]
+        try:
+            channels = tuple(int(c) for c in channels)
+        except (TypeError, ValueError):
+            channels = ()
+        if not channels or min(channels) < 1:
+            raise ValueError(f"autoencoder_channels must be a non-empty list of positive widths, got "
+                             f"{self.autoencoder_channels!r}")
+        self.autoencoder_channels = channels  # one form (a tuple of ints), so provenance compares alike
+        for field in ("diffusion_steps", "distill_steps", "likelihood_steps", "autoencoder_steps",
+                      "distill_noise_draws", "sampler_fourier_features", "likelihood_fourier_features"):
             if int(getattr(self, field)) < 0:
                 raise ValueError(f"{field} must be >= 0, got {getattr(self, field)}")
-        for field in ("batch_size", "hidden_dim", "num_layers", "num_ode_steps", "checkpoint_every", "log_every",
+        for field in ("batch_size", "autoencoder_batch_size", "latent_dim", "hidden_dim", "num_layers", "num_ode_steps",
+                      "checkpoint_every", "log_every",
                       "likelihood_cluster_size", "likelihood_neighbour_pool", "likelihood_ensemble"):
             if int(getattr(self, field)) < 1:
                 raise ValueError(f"{field} must be >= 1, got {getattr(self, field)}")
@@ -143,7 +169,31 @@ def stage_config(config: TrainingConfig, stage: str) -> tuple[dict, str]:
     return fields, hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()
 
 
+def stages_for(observation_spec) -> tuple[str, ...]:
+    """The stages of a problem with this observation spec: :data:`IMAGE_STAGE` first for images.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl.data import Bounded, Unbounded
+        >>> stages_for(Unbounded(shape=(4,)))
+        ('diffusion', 'distill', 'likelihood')
+        >>> stages_for(Bounded(0, 255, shape=(3, 32, 32), dtype=torch.uint8))
+        ('autoencoder', 'diffusion', 'distill', 'likelihood')
+    """
+    from torchrl_voila.modules.autoencoder import image_shape_of
+
+    return ((IMAGE_STAGE,) if image_shape_of(observation_spec) is not None else ()) + STAGES
+
+
 # ---------------------------------------------------------------------------- networks
+def build_autoencoder(image_shape, config: TrainingConfig):
+    """``(ImageAutoencoder, its encoder's constructor kwargs)`` for images of ``image_shape``."""
+    from torchrl_voila.modules.autoencoder import ImageAutoencoder
+
+    autoencoder = ImageAutoencoder(tuple(image_shape), config.latent_dim, channels=tuple(config.autoencoder_channels))
+    return autoencoder.to(config.device), autoencoder.encoder.constructor_kwargs()
+
+
 def build_networks(state_dim: int, observation_dim: int, num_actions: int, config: TrainingConfig,
                    transition_dim: int | None = None) -> dict:
     """``{name: (network, constructor kwargs)}`` of the five VOiLA networks (untrained).

@@ -32,7 +32,7 @@ from torchrl_voila.trainers.checkpoint import (
     restore_rng_state,
     save_checkpoint,
 )
-from torchrl_voila.trainers.config import STAGE_NETWORKS, STAGES, TrainingConfig
+from torchrl_voila.trainers.config import IMAGE_STAGE, STAGE_NETWORKS, STAGES, TrainingConfig
 
 __all__ = ["TrainingDivergedError", "train_stage", "fit_normalization", "restore_networks", "likelihood_spread"]
 
@@ -59,14 +59,18 @@ def _generator(seed: int, device) -> torch.Generator:
 
 
 def _stage_seed(config: TrainingConfig, stage: str, purpose: int) -> int:
-    # Distinct, reproducible streams per stage and purpose (sampling, loss noise, teacher noise).
-    return config.seed * 1_000 + STAGES.index(stage) * 10 + purpose
+    # Distinct, reproducible streams per stage and purpose (sampling, loss noise, teacher noise);
+    # the image stage comes after the others here, so their streams are those of runs without it.
+    index = STAGES.index(stage) if stage in STAGES else len(STAGES)
+    return config.seed * 1_000 + index * 10 + purpose
 
 
 # ---------------------------------------------------------------------------- one stage
 def _stage_losses(stage: str, nets: dict, teachers: dict, config: TrainingConfig, loss_rng: torch.Generator):
-    from torchrl_voila.objectives import ContrastiveLikelihoodLoss, DiffusionLoss, DistillationLoss
+    from torchrl_voila.objectives import AutoencoderLoss, ContrastiveLikelihoodLoss, DiffusionLoss, DistillationLoss
 
+    if stage == IMAGE_STAGE:
+        return {"autoencoder": AutoencoderLoss(nets["autoencoder"])}  # reads "image"
     if stage == "diffusion":
         transition = DiffusionLoss(nets["transition_denoiser"], generator=loss_rng)
         transition.set_keys(sample="transition_target", cond="state", action="action")
@@ -142,7 +146,8 @@ def train_stage(
     if stage == "distill" and config.distill_noise_draws > 0:
         data = _distillation_set(data, losses, config, progress)
     precompute_time = time.perf_counter() - precompute_start
-    batch_size = config.likelihood_batch_size if stage == "likelihood" else config.batch_size
+    batch_size = {"likelihood": config.likelihood_batch_size, IMAGE_STAGE: config.autoencoder_batch_size}.get(
+        stage, config.batch_size)
     # The members of a likelihood ensemble each get their own minibatch (that is what keeps
     # their errors apart): one draw of len(losses) batches, split in order (whole clusters).
     split_batch = stage == "likelihood" and len(losses) > 1
@@ -315,6 +320,8 @@ def restore_networks(nets: dict, checkpoint: dict, stage: str) -> None:
 
 
 def fit_normalization(nets: dict, data: TensorDict, stage: str) -> None:
+    if stage == IMAGE_STAGE:  # images are scaled to [0, 1]; nothing to fit
+        return
     if stage == "diffusion":
         nets["transition_denoiser"].fit_normalization(data["transition_target"], data["state"])
         nets["observation_denoiser"].fit_normalization(data["observation"], data["next_state"])

@@ -10,6 +10,12 @@ Stages (each can run alone; ``"all"`` runs the missing ones in order):
 3. ``likelihood``: ``l(s', a, o)`` by in-batch InfoNCE
    (:class:`~torchrl_voila.objectives.ContrastiveLikelihoodLoss`).
 
+For image observations (``uint8 [C, H, W]``) an ``autoencoder`` stage runs first
+(:class:`~torchrl_voila.objectives.AutoencoderLoss` on the data's frames, a ``latent_dim``
+latent); the data's observations are then encoded once by its frozen encoder, the other
+three stages learn in that latent, their checkpoints record the encoder's checksum as an
+upstream, and the learned model saves the encoder with its networks.
+
 Minibatches come from a :class:`~torchrl.data.TensorDictReplayBuffer` (``RandomSampler``,
 its own ``torch.Generator``). Every ``checkpoint_every`` steps, and at a stage's end, the
 stage's networks, optimizer, step and RNG states are written atomically to
@@ -29,7 +35,7 @@ or, with ``force=True``, is retrained. Training ``diffusion`` invalidates (remov
 Run folder::
 
     RUN/config.json              # data set, problem, config of the latest call
-    RUN/checkpoints/<stage>.pt   # latest checkpoint of each stage, with its provenance
+    RUN/checkpoints/<stage>.pt   # latest checkpoint of each stage (autoencoder.pt for images), with its provenance
     RUN/logs/scalars/*.csv       # metrics
     RUN/training_curves.png      # loss curves of every stage
     RUN/training_summary.json    # steps, wall time, steps/s and final metrics per stage
@@ -45,16 +51,26 @@ from pathlib import Path
 from typing import Any, Callable
 
 import torch
+from tensordict import TensorDict
 
 from torchrl_voila.data.codec import SpecCodec, flatten_transitions, state_codecs
 from torchrl_voila.data.collection import load_transitions, read_manifest
-from torchrl_voila.envs.learned import LearnedPOMDPModel
+from torchrl_voila.envs.learned import LearnedPOMDPModel, latent_observation_spec
 from torchrl_voila.envs.registry import make_model
 from torchrl_voila.io.atomic import atomic_write_json
 from torchrl_voila.io.fileformat import state_checksum
 from torchrl_voila.io.lock import FolderLockedError, folder_lock
 from torchrl_voila.trainers.checkpoint import CheckpointError, load_checkpoint
-from torchrl_voila.trainers.config import STAGE_NETWORKS, STAGES, TrainingConfig, build_networks, stage_config
+from torchrl_voila.trainers.config import (
+    IMAGE_STAGE,
+    STAGE_NETWORKS,
+    STAGES,
+    TrainingConfig,
+    build_autoencoder,
+    build_networks,
+    stage_config,
+    stages_for,
+)
 from torchrl_voila.trainers.curves import plot_training_curves
 from torchrl_voila.trainers.stages import TrainingDivergedError, fit_normalization, restore_networks, train_stage
 
@@ -104,6 +120,15 @@ def _make_loggers(run_dir: Path, logger) -> list:
 DEPENDS_ON = {"distill": "diffusion"}
 
 
+def _upstream(stage: str, stages: tuple) -> tuple[str, ...]:
+    """The stages whose networks ``stage`` is made from: its teacher, and for image problems
+    the autoencoder whose latent it learns in."""
+    out = (DEPENDS_ON[stage],) if stage in DEPENDS_ON else ()
+    if IMAGE_STAGE in stages and stage != IMAGE_STAGE:
+        out += (IMAGE_STAGE,)
+    return out
+
+
 class _RunState:
     """The run folder: config, checkpoints, summary."""
 
@@ -114,11 +139,12 @@ class _RunState:
     def checkpoint_path(self, stage: str) -> Path:
         return self.checkpoints / f"{stage}.pt"
 
-    def invalidate_below(self, stage: str) -> list[str]:
-        """Remove the checkpoints made from ``stage``'s networks (distill from diffusion)."""
+    def invalidate_below(self, stage: str, stages: tuple) -> list[str]:
+        """Remove the checkpoints made from ``stage``'s networks (distill from diffusion; every
+        other stage from the autoencoder)."""
         removed = []
-        for below in DEPENDS_ON:
-            if DEPENDS_ON[below] == stage and self.checkpoint_path(below).exists():
+        for below in stages:
+            if stage in _upstream(below, stages) and self.checkpoint_path(below).exists():
                 self.checkpoint_path(below).unlink()
                 removed.append(below)
         return removed
@@ -184,7 +210,9 @@ def train_voila(
     Args:
         data_dir: a data set written by :func:`~torchrl_voila.data.collect_transitions`.
         run_dir: the run folder (created; reused when resuming).
-        stage: ``"all"`` or one of :data:`STAGES`. ``distill`` needs a trained ``diffusion``.
+        stage: ``"all"`` or one of :data:`STAGES` (or ``"autoencoder"``, for image observations).
+            ``distill`` needs a trained ``diffusion``; for image observations, the other
+            stages need a trained ``autoencoder`` (:func:`~torchrl_voila.trainers.config.stages_for`).
         config: hyperparameters (default :class:`TrainingConfig()`).
         resume: continue from the stages' checkpoints (a trained stage is skipped; a larger
             step count continues it). ``False`` retrains the selected stages from scratch.
@@ -226,8 +254,8 @@ def train_voila(
         a stage is missing).
     """
     config = (config or TrainingConfig()).validate()
-    if stage != "all" and stage not in STAGES:
-        raise ValueError(f"stage must be 'all' or one of {STAGES}, got {stage!r}")
+    if stage != "all" and stage not in (IMAGE_STAGE,) + STAGES:
+        raise ValueError(f"stage must be 'all' or one of {(IMAGE_STAGE,) + STAGES}, got {stage!r}")
     data_dir, run = Path(data_dir), _RunState(Path(run_dir))
     manifest = read_manifest(data_dir)
     run.dir.mkdir(parents=True, exist_ok=True)
@@ -271,33 +299,29 @@ def _run_stages(data_dir, run, manifest, task_model, stage, config, resume, prog
     """The body of :func:`train_voila`: data, networks, the stages in order, the final model."""
     device = torch.device(config.device)
     codecs = state_codecs(task_model)  # f_T learns the dynamic leaves; static and derived ones are the task's
-    state_codec, observation_codec = codecs.input, SpecCodec(task_model.observation_spec)
+    stages = stages_for(task_model.observation_spec)
+    if stage != "all" and stage not in stages:
+        raise ValueError(f"stage {stage!r} is for image observations; {manifest['problem']} observes "
+                         f"{task_model.observation_spec.dtype} {tuple(task_model.observation_spec.shape)}")
     torch.manual_seed(config.seed)
     buffer = load_transitions(data_dir)  # verified against its checksums, mapped read-only
     data_info = {"checksum": buffer.checksum, "num_transitions": len(buffer), "problem": manifest["problem"]}
-    # the learning tuples: four float columns derived from the raw rows (the raw data set stays on disk)
-    data = flatten_transitions(buffer.storage[:], state_codec, observation_codec, target_codec=codecs.target).to(device)
+    raw = buffer.storage[:]
     del buffer
-    # What f_T's diffusion model samples: the step s' - s of the dynamic leaves, or s' itself.
-    target, now = data.pop("next_target"), data.pop("state_target")
-    data["transition_target"] = target - now if config.transition_residual else target
-    del target, now
-    built = build_networks(state_codec.dim, observation_codec.dim, task_model.num_actions, config,
-                           transition_dim=codecs.target.dim)
-    nets = {name: net for name, (net, _) in built.items()}
-    network_kwargs = {name: kwargs for name, (_, kwargs) in built.items()}
 
     summary_path = run.dir / "training_summary.json"
     summary = json.loads(summary_path.read_text()) if summary_path.exists() and resume else {}
     if not isinstance(summary, dict):
         raise CheckpointError(f"{summary_path} is not a training summary; move it away")
     summary.setdefault("stages", {})
-    selected = STAGES if stage == "all" else (stage,)
-    for name in STAGES:
+    selected = stages if stage == "all" else (stage,)
+
+    def run_stage(name: str, data: TensorDict, nets: dict) -> None:
+        """Train ``name`` (when selected and not done) or restore its networks from its checkpoint."""
         upstream = {}
-        if name in DEPENDS_ON:
-            teacher = run.load_stage(DEPENDS_ON[name], device)
-            upstream = {DEPENDS_ON[name]: _networks_checksum(teacher) if teacher is not None else None}
+        for above in _upstream(name, stages):
+            ckpt = run.load_stage(above, device)
+            upstream[above] = _networks_checksum(ckpt) if ckpt is not None else None
         provenance = _provenance(name, config, data_info, upstream)
         checkpoint = run.load_stage(name, device) if (resume or name not in selected) else None
         retrain = name in selected
@@ -318,7 +342,7 @@ def _run_stages(data_dir, run, manifest, task_model, stage, config, resume, prog
                 restore_networks(nets, checkpoint, name)
                 if name in selected and verbose:
                     print(f"stage {name}: already trained ({checkpoint['step']} steps), skipped")
-            continue
+            return
         teachers = {}
         if name == "distill":
             teacher_ckpt = run.load_stage("diffusion", device)
@@ -333,7 +357,7 @@ def _run_stages(data_dir, run, manifest, task_model, stage, config, resume, prog
                 "observation_denoiser": nets["observation_denoiser"].requires_grad_(False),
                 "step": teacher_ckpt["step"],
             }
-        removed = run.invalidate_below(name)  # made from the networks about to change
+        removed = run.invalidate_below(name, stages)  # made from the networks about to change
         if removed and verbose:
             print(f"stage {name}: removed the {', '.join(removed)} checkpoint made from its old networks")
         if checkpoint is None:
@@ -343,28 +367,77 @@ def _run_stages(data_dir, run, manifest, task_model, stage, config, resume, prog
             provenance=provenance,
         )
         summary["stages"][name] = result
-        for below in (b for b, above in DEPENDS_ON.items() if above == name):
+        for below in (b for b in stages if name in _upstream(b, stages)):
             summary["stages"].pop(below, None)
         if verbose:
             rate = f", {result['steps_per_s']} steps/s" if result["steps_per_s"] else ""
             print(f"stage {name}: {result['steps']} steps in {result['wall_time_s']:.1f} s{rate}; {result['metrics']}")
         atomic_write_json(summary_path, summary)
-    atomic_write_json(run.dir / "config.json", record)  # after the checks: the config this folder now holds
 
+    nets, network_kwargs, encoder = {}, {}, None
+    observations = raw.get(("next", "observation"))
+    if IMAGE_STAGE in stages:
+        # Images: the autoencoder first, then every other stage learns in its frozen latent,
+        # computed once for the whole data set (a 3x32x32 frame is 64 floats, not 3,072).
+        nets[IMAGE_STAGE], network_kwargs["observation_encoder"] = build_autoencoder(
+            task_model.observation_spec.shape, config)
+        images = TensorDict({"image": observations}, batch_size=raw.batch_size, device=device)
+        run_stage(IMAGE_STAGE, images, nets)
+        del images
+        trained = run.load_stage(IMAGE_STAGE, device)
+        if trained is None or trained["step"] < trained["total_steps"]:
+            if stage == IMAGE_STAGE:
+                return _finish(run, summary, summary_path, record, stages, nets, None, network_kwargs, task_model,
+                               manifest, config, device, verbose)
+            raise RuntimeError(
+                f"stage {stage!r} of an image problem needs a trained autoencoder stage in "
+                f"{run.checkpoint_path(IMAGE_STAGE)}; run --stage autoencoder (or all) first"
+            )
+        encoder = nets[IMAGE_STAGE].encoder.eval()
+        observations = encoder.encode_in_chunks(observations, device=device).cpu()
+    observation_codec = SpecCodec(latent_observation_spec(encoder) if encoder is not None
+                                  else task_model.observation_spec)
+    state_codec = codecs.input
+    # the learning tuples: four float columns derived from the raw rows (the raw data set stays on disk)
+    rows = TensorDict({"state": raw["state"], "action": raw["action"],
+                       "next": {"state": raw["next", "state"], "observation": observations}}, batch_size=raw.batch_size)
+    data = flatten_transitions(rows, state_codec, observation_codec, target_codec=codecs.target).to(device)
+    del rows, raw, observations
+    # What f_T's diffusion model samples: the step s' - s of the dynamic leaves, or s' itself.
+    target, now = data.pop("next_target"), data.pop("state_target")
+    data["transition_target"] = target - now if config.transition_residual else target
+    del target, now
+    built = build_networks(state_codec.dim, observation_codec.dim, task_model.num_actions, config,
+                           transition_dim=codecs.target.dim)
+    nets.update({name: net for name, (net, _) in built.items()})
+    network_kwargs.update({name: kwargs for name, (_, kwargs) in built.items()})
+    for name in STAGES:
+        run_stage(name, data, nets)
+    return _finish(run, summary, summary_path, record, stages, nets, encoder, network_kwargs, task_model, manifest,
+                   config, device, verbose)
+
+
+def _finish(run, summary, summary_path, record, stages, nets, encoder, network_kwargs, task_model, manifest, config,
+            device, verbose):
+    """Record the run's config and curves, and write the learned model once every stage is trained."""
+    atomic_write_json(run.dir / "config.json", record)  # after the checks: the config this folder now holds
     summary["learned_model"] = None
-    finals = {name: run.load_stage(name, device) for name in STAGES}
+    finals = {name: run.load_stage(name, device) for name in stages}
     histories = {name: ckpt.get("history", []) for name, ckpt in finals.items() if ckpt is not None}
     if any(histories.values()):
         summary["training_curves"] = str(plot_training_curves(histories, run.dir / "training_curves.png"))
     if all(ckpt is not None and ckpt["step"] >= ckpt["total_steps"] for ckpt in finals.values()):
-        for name in STAGES:
+        for name in stages:
             restore_networks(nets, finals[name], name)
+        names = ("transition_generator", "observation_generator", "likelihood") + (
+            ("observation_encoder",) if encoder is not None else ())
         model = LearnedPOMDPModel(
             task_model,
             nets["transition_generator"],
             nets["observation_generator"],
             nets["likelihood"],
-            network_kwargs={k: network_kwargs[k] for k in ("transition_generator", "observation_generator", "likelihood")},
+            observation_encoder=encoder,
+            network_kwargs={k: network_kwargs[k] for k in names},
             problem={"name": manifest["problem"], "kwargs": manifest["problem_kwargs"]},
             transition_residual=config.transition_residual,
             # the problem's flag, recorded with the model: exact dynamics are drawn at omega = 0
@@ -373,6 +446,8 @@ def _run_stages(data_dir, run, manifest, task_model, stage, config, resume, prog
         )
         summary["deterministic_dynamics"] = model.deterministic_dynamics
         summary["transition_temperature"] = model.transition_temperature
+        if encoder is not None:
+            summary["latent_dim"] = encoder.latent_dim
         summary["learned_model_checksum"] = model.save(run.dir / "learned_model.pt")
         summary["learned_model"] = str(run.dir / "learned_model.pt")
         if verbose:

@@ -603,7 +603,8 @@ class VOPPPlanner(BeliefPolicy):
         tree, previous = self._reuse_tree, self._previous_action
         if tree is None or previous is None or tree.num_roots != belief.batch_size[0]:
             return None
-        observation = tensordict.get(self.observation_key).to(self.device)
+        # the tree holds the model's observations (a learned image model's latents)
+        observation = self.model.encode_observation(tensordict.get(self.observation_key).to(self.device))
         child = child_under(tree, self.model, previous, observation)
         is_init = tensordict.get(self.is_init_key).reshape(-1).to(self.device).bool()
         child = torch.where(is_init, -1, child)
