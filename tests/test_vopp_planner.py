@@ -461,6 +461,40 @@ def test_mean_backup_passes_up_the_visit_weighted_mean():
     assert checked > 0
 
 
+@pytest.mark.parametrize("leaf_bound, leaf", [("upper", 5.0), ("lower", 50.0), ("none", 5.0)])
+def test_leaf_bound_clips_what_a_node_passes_up_at_its_mean_leaf_value(leaf_bound, leaf):
+    # Rewards 1-3 per step and a constant leaf value: every arrival at a node adds the leaf to
+    # its bound sum, and a node passes up its mean backup clipped at that mean (from above for
+    # "upper", from below for "lower"; "none" keeps no bound and passes the mean up as is).
+    from torchrl_voila.planners.vopp.tree import edge_segments
+    model = CoinChain(num_actions=3, discount=0.9, action_bonus=1.0, leaf=leaf)
+    belief = model.initial_belief(100).unsqueeze(0)
+    _, info, tree = run(model, belief, num_iterations=4, num_simulations=300, max_depth=4, value_backup="mean",
+                        leaf_bound=leaf_bound, return_tree=True)
+    check_tree_invariants(tree)
+    n = tree.num_nodes
+    expected_bound = tree.node_visits[1:n] * (leaf if leaf_bound != "none" else 0.0)
+    torch.testing.assert_close(tree.node_bound_sum[1:n], expected_bound)
+    clipped = 0
+    for node in range(1, n):
+        _, _, _, edges = edge_segments(tree, torch.tensor([node]))
+        visits = tree.edge_visits[edges]
+        passed_up = float(tree.node_contribution[node] / tree.node_visits[node])
+        if visits.sum() == 0:  # a leaf passes up its leaf value, which is the bound
+            assert passed_up == pytest.approx(leaf, abs=1e-9)
+            continue
+        q = (tree.edge_reward_sum[edges] + 0.9 * tree.edge_child_value_sum[edges]) / visits.clamp(min=1)
+        mean = float((visits * q).sum() / visits.sum())
+        expected = {"upper": min(mean, leaf), "lower": max(mean, leaf), "none": mean}[leaf_bound]
+        assert passed_up == pytest.approx(expected, abs=1e-9)
+        clipped += expected != mean
+    # With these leaves every internal node's mean lies beyond the bound (r + 0.9 * leaf).
+    assert clipped > 0 if leaf_bound != "none" else clipped == 0
+    assert math.isfinite(info["root_value"].item())
+    with pytest.raises(ValueError, match="leaf_bound"):
+        VOPPConfig(leaf_bound="max")
+
+
 def test_num_levels_counts_every_search_level():
     model = Tiger(seed=0)
     belief = model.initial_belief(500).unsqueeze(0)

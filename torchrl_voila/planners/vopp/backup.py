@@ -34,7 +34,7 @@ import torch
 
 from torchrl_voila.planners.vopp.tree import VOPPTree, edge_segments
 
-__all__ = ["VALUE_BACKUPS", "backup_nodes", "backup_tree"]
+__all__ = ["LEAF_BOUNDS", "VALUE_BACKUPS", "backup_nodes", "backup_tree"]
 
 
 def _segment_max(values: torch.Tensor, owner: torch.Tensor, num_segments: int) -> torch.Tensor:
@@ -48,10 +48,12 @@ def _segment_sum(values: torch.Tensor, owner: torch.Tensor, num_segments: int) -
 
 #: ``VOPPConfig.value_backup`` values: what a node passes up to its parent edge's ``Q``.
 VALUE_BACKUPS = ("soft", "mean", "policy")
+#: ``VOPPConfig.leaf_bound`` values: what the problem's leaf value is known to be.
+LEAF_BOUNDS = ("none", "upper", "lower")
 
 
 def backup_nodes(tree: VOPPTree, nodes: torch.Tensor, *, eta: float, discount: float,
-                 value_backup: str = "soft") -> torch.Tensor:
+                 value_backup: str = "soft", leaf_bound: str = "none") -> torch.Tensor:
     """Back up the distinct ``nodes`` (their children's values must be current).
 
     Returns the value each node passes up to its parent: ``V(b)`` (eq. 3, ``"soft"``) or the
@@ -59,6 +61,15 @@ def backup_nodes(tree: VOPPTree, nodes: torch.Tensor, *, eta: float, discount: f
     (``"mean"``: the return of the simulated policy, free of the optimism that a soft
     maximum over few-sample estimates adds at every level), or ``"policy"``, the new
     policy's expectation ``sum_a pi(a|b) Q(b, a)`` over the visited actions.
+
+    ``leaf_bound="upper"`` (the leaf value never underestimates a state's value, e.g. a
+    full-information value such as Navigation's) caps what a node passes up at the mean leaf
+    value of every simulation that arrived at it, ``h(b)`` (``node_bound_sum / N(b)``): an
+    estimate of an upper bound on ``V(b)`` from all of the node's samples, where the backed-up
+    value rests on the few samples of each action and a (soft) maximum over them is biased
+    upwards. ``"lower"`` (the leaf is the value of a policy that can always be followed, e.g.
+    RockSample's walk east and exit) raises it to at least ``h(b)``. The node's own ``V`` and
+    preferences are not changed.
     """
     num = nodes.numel()
     num_actions = tree.num_actions
@@ -119,17 +130,28 @@ def backup_nodes(tree: VOPPTree, nodes: torch.Tensor, *, eta: float, discount: f
     tree.node_default_preference.index_copy_(0, nodes, default)
     tree.node_value_ready.index_copy_(0, nodes, ready | internal | has_leaf)
     if value_backup == "soft":
-        return value
-    if value_backup == "mean":
-        weight = visits
-    else:  # "policy": the new policy's expectation of Q over the visited actions
-        weight = torch.exp(eta_preference - top.index_select(0, owner)).mul_(visited)
-    total = _segment_sum(weight * q, owner, num) / _segment_sum(weight, owner, num).clamp(min=1e-300)
-    return torch.where(internal, total, leaf_value)
+        passed_up = value
+    else:
+        if value_backup == "mean":
+            weight = visits
+        else:  # "policy": the new policy's expectation of Q over the visited actions
+            weight = torch.exp(eta_preference - top.index_select(0, owner)).mul_(visited)
+        total = _segment_sum(weight * q, owner, num) / _segment_sum(weight, owner, num).clamp(min=1e-300)
+        passed_up = torch.where(internal, total, leaf_value)
+    return _apply_leaf_bound(tree, nodes, passed_up, leaf_bound)
+
+
+def _apply_leaf_bound(tree: VOPPTree, nodes: torch.Tensor, passed_up: torch.Tensor, leaf_bound: str):
+    if leaf_bound == "none":
+        return passed_up
+    arrivals = tree.node_visits.index_select(0, nodes)
+    bound = tree.node_bound_sum.index_select(0, nodes) / arrivals.clamp(min=1)
+    clipped = torch.minimum(passed_up, bound) if leaf_bound == "upper" else torch.maximum(passed_up, bound)
+    return torch.where(arrivals > 0, clipped, passed_up)  # roots: nothing arrives, nothing to clip
 
 
 def backup_tree(tree: VOPPTree, touched: list[torch.Tensor], *, eta: float, discount: float,
-                value_backup: str = "soft") -> None:
+                value_backup: str = "soft", leaf_bound: str = "none") -> None:
     """Back up ``touched[d]`` (distinct nodes of depth ``d``) from the deepest depth to the roots.
 
     After a node's value changes, its parent edge's ``sum_o N V`` moves by the difference of
@@ -153,7 +175,8 @@ def backup_tree(tree: VOPPTree, touched: list[torch.Tensor], *, eta: float, disc
         nodes = touched[depth]
         if nodes.numel() == 0:
             continue
-        passed_up = backup_nodes(tree, nodes, eta=eta, discount=discount, value_backup=value_backup)
+        passed_up = backup_nodes(tree, nodes, eta=eta, discount=discount, value_backup=value_backup,
+                                 leaf_bound=leaf_bound)
         if depth > 0:
             contribution = tree.node_visits.index_select(0, nodes) * passed_up
             delta = contribution - tree.node_contribution.index_select(0, nodes)

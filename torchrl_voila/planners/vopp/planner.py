@@ -75,7 +75,7 @@ from tensordict import TensorDictBase
 from torchrl_voila.envs.model import POMDPModel
 from torchrl_voila.envs.validation import NonFiniteModelError, check_budget, check_model
 from torchrl_voila.modules.belief_policy import BeliefPolicy
-from torchrl_voila.planners.vopp.backup import VALUE_BACKUPS, backup_tree
+from torchrl_voila.planners.vopp.backup import LEAF_BOUNDS, VALUE_BACKUPS, backup_tree
 from torchrl_voila.planners.vopp.reuse import child_under, extract_subtrees
 from torchrl_voila.planners.vopp.search import allocate_root_actions, root_edge_table, root_policy, simulate, take_rows
 from torchrl_voila.planners.vopp.tree import VOPPTree, edge_segments, empty_tree
@@ -133,6 +133,11 @@ class VOPPConfig:
         value_backup: what a node passes up to its parent's ``Q``: ``"soft"``, its value
             ``V(b)`` (eq. 3); ``"mean"``, the visit-weighted mean of its actions' ``Q``
             (:func:`~torchrl_voila.planners.vopp.backup.backup_nodes`).
+        leaf_bound: what the model's leaf value is known to be, for the backup
+            (:func:`~torchrl_voila.planners.vopp.backup.backup_nodes`): ``"upper"`` caps the
+            value a node passes up at the mean leaf value of the simulations that arrived at
+            it, ``"lower"`` raises it to at least that; ``"none"`` (default) leaves it alone.
+            Costs one leaf evaluation per simulated step.
         reuse_tree: :class:`VOPPPlanner` starts each call from the subtree of the last
             search under the executed action and the received observation
             (:mod:`~torchrl_voila.planners.vopp.reuse`), instead of a fresh tree.
@@ -163,6 +168,7 @@ class VOPPConfig:
     final_visit_floor: float = 0.1
     reuse_tree: bool = False
     value_backup: str = "soft"
+    leaf_bound: str = "none"
     widening_k: float = 1.0
     widening_alpha: float = 0.5
     max_nodes: int = 1 << 22
@@ -195,6 +201,8 @@ class VOPPConfig:
             raise ValueError(f"expansion must be one of {EXPANSIONS}, got {self.expansion!r}")
         if self.value_backup not in VALUE_BACKUPS:
             raise ValueError(f"value_backup must be one of {VALUE_BACKUPS}, got {self.value_backup!r}")
+        if self.leaf_bound not in LEAF_BOUNDS:
+            raise ValueError(f"leaf_bound must be one of {LEAF_BOUNDS}, got {self.leaf_bound!r}")
         if self.final_action not in FINAL_ACTIONS:
             raise ValueError(f"final_action must be one of {FINAL_ACTIONS}, got {self.final_action!r}")
         if not 0 <= self.root_uniform_share <= 1 or not 0 <= self.final_visit_floor <= 1:
@@ -215,21 +223,17 @@ _PROBLEM_SETTINGS = {
     "MARS": dict(eta=2.0, depth_alpha=0.5, depth_beta=1.0, max_depth=90),
 }
 _DEVICE_SETTINGS = {
-    # 2-core CPU, measured with few episodes (noisy): Navigation at 0.1 s/step scored 12.9
-    # with 1,000 simulations per iteration against 9.9 (500) and 4.2 (2,000), 4 episodes each;
-    # MARS(20, 20) at 1 s/step 39 (1,000, 2 episodes), 49 (2,000, 5), 34 (3,000, 3), 56 (4,000, 2);
-    # seeds 0-3 with 2 workers: 43.6 +- 6.8 (2,000) against 47.8 +- 11.1 (4,000).
-    # Navigation (docs/results.md, 50 episodes per cell, seeds 0-49): the paper's settings
-    # (soft backup, depth k + 1, 1,000 simulations) fell with the budget, 10.8 / 10.1 / 9.5 at
-    # 0.01 / 0.1 / 1 s; these score 12.1 / 11.7 / 11.7, level with greedy's 12.5 ± 0.9
-    # (paired -0.5 ± 1.1 to -0.8 ± 1.1). An iteration of 12,000 costs little more than one of
-    # 1,000 (the per-level overhead dominates), and the uniform root share with common
-    # particles makes the first iteration a paired one-step comparison of the actions.
+    # CPU values were chosen by measurement on the 2-core benchmark CPU (docs/results.md has
+    # the tables and the variants tried). Navigation: an iteration of 12,000 simulations costs
+    # little more than one of 1,000 there (the per-level overhead dominates); the uniform root
+    # share over common particles makes the first iteration a paired one-step comparison of
+    # the actions; its leaf value is a full-information value, an upper bound, and capping the
+    # soft backup at it is what made the tree's return rise with the budget.
     "cpu": {
         "default": dict(num_simulations=1000, num_particles=20_000),
         "MARS": dict(num_simulations=4000),
-        "Navigation": dict(num_simulations=12_000, value_backup="mean", depth_alpha=0.5, common_particles=True,
-                           root_uniform_share=1.0, final_action="q"),
+        "Navigation": dict(num_simulations=12_000, depth_alpha=0.5, common_particles=True, root_uniform_share=1.0,
+                           final_action="q", leaf_bound="upper"),
     },
     "cuda": {
         "default": dict(num_simulations=30_000, num_particles=100_000),
@@ -480,10 +484,10 @@ def _plan(model, belief, config, generator, step_seconds=None, tree=None):
         record = simulate(tree, model, state, sim_root, depth, eta=config.eta, generator=generator,
                           single_expansion=config.expansion == "single", widening_k=config.widening_k,
                           widening_alpha=config.widening_alpha, deadline=search_deadline, synchronize=synchronize,
-                          root_actions=first_actions)
+                          root_actions=first_actions, leaf_bound=config.leaf_bound != "none")
         backup_start = time.perf_counter()
         backup_tree(tree, record.touched, eta=config.eta, discount=float(model.discount),
-                    value_backup=config.value_backup)
+                    value_backup=config.value_backup, leaf_bound=config.leaf_bound)
         # A NaN or infinite reward or leaf value reaches the roots' values in this backup: one
         # check per iteration instead of one per level.
         root_values = tree.node_value[:num_roots]

@@ -145,7 +145,8 @@ def extract_subtrees(tree: VOPPTree, new_roots: torch.Tensor, *, eta: float) -> 
 
     # Fresh roots: the state of empty_tree's roots.
     fresh_rows = fresh[:num_roots].nonzero().squeeze(1)
-    for name in ("node_visits", "node_value", "node_leaf_value_sum", "node_leaf_count", "node_contribution"):
+    for name in ("node_visits", "node_value", "node_leaf_value_sum", "node_leaf_count", "node_contribution",
+                 "node_bound_sum"):
         fields[name][fresh_rows] = 0
     fields["node_value_ready"][fresh_rows] = False
     fields["node_default_preference"][fresh_rows] = -math.log(num_actions) / eta

@@ -207,11 +207,16 @@ def take_rows(td: TensorDictBase, index: torch.Tensor) -> TensorDictBase:
     return td.apply(lambda tensor: tensor.index_select(0, index), batch_size=[index.numel()], device=td.device)
 
 
-def _add_leaf_values(tree, model, nodes, state, depth, generator) -> None:
+def _leaf_values(tree, model, state, depth, generator) -> torch.Tensor:
+    # The flat hook: the batch is already flat and trusted (saves the public wrapper's reshapes).
+    return model._leaf_value(state, depth, generator).to(tree.node_leaf_value_sum.dtype)
+
+
+def _add_leaf_values(tree, model, nodes, state, depth, generator, value=None) -> None:
     if nodes.numel() == 0:
         return
-    # The flat hook: the batch is already flat and trusted (saves the public wrapper's reshapes).
-    value = model._leaf_value(state, depth, generator).to(tree.node_leaf_value_sum.dtype)
+    if value is None:
+        value = _leaf_values(tree, model, state, depth, generator)
     tree.node_leaf_value_sum.index_add_(0, nodes, value)
     tree.node_leaf_count.index_add_(0, nodes, torch.ones_like(value))
 
@@ -259,6 +264,7 @@ def simulate(
     deadline: float | None = None,
     synchronize=None,
     root_actions: torch.Tensor | None = None,
+    leaf_bound: bool = False,
 ) -> SearchRecord:
     """Run one iteration's simulations from the roots to ``depth`` (or to termination).
 
@@ -268,7 +274,9 @@ def simulate(
     creating a node at every level (the official VOPP). A tree with ``widening`` assigns
     children by progressive widening (:mod:`~torchrl_voila.planners.vopp.widening`).
     ``root_actions`` (one per simulation) replaces the first level's sampled actions
-    (:func:`allocate_root_actions`). Returns the :class:`SearchRecord` the backup needs.
+    (:func:`allocate_root_actions`). With ``leaf_bound`` every simulation that arrives at a
+    node adds its leaf value to ``node_bound_sum`` (``VOPPConfig.leaf_bound``). Returns the
+    :class:`SearchRecord` the backup needs.
     """
     device = sim_root.device
     num_roots, num_actions = tree.num_roots, tree.num_actions
@@ -380,6 +388,11 @@ def simulate(
         tree.edge_visits.index_add_(0, counted_edge, ones[: counted_edge.numel()])
         tree.edge_reward_sum.index_add_(0, counted_edge, counted_reward)
         tree.node_visits.index_add_(0, sim_child, ones[: sim_child.numel()])
+        arrived_value = None  # leaf values of the arrived simulations (alive's rows of next_state)
+        if leaf_bound:
+            arrived = next_state if alive is None else take_rows(next_state, alive)
+            arrived_value = _leaf_values(tree, model, arrived, level + 1, generator)
+            tree.node_bound_sum.index_add_(0, sim_child, arrived_value)
         if num_roots == 1:
             record.num_steps += counted_edge.numel()
         else:
@@ -397,7 +410,8 @@ def simulate(
             if stop.numel():
                 stop_rows = stop if alive is None else alive.index_select(0, stop)
                 _add_leaf_values(tree, model, sim_child.index_select(0, stop), take_rows(next_state, stop_rows),
-                                 level, generator)
+                                 level, generator,
+                                 value=None if arrived_value is None else arrived_value.index_select(0, stop))
                 go_on = (~created).nonzero().squeeze(1)
                 inverse = inverse.index_select(0, go_on)
         rows = alive

@@ -22,7 +22,9 @@ Index conventions (all ids are ``int64``, assigned in creation order, never reus
   edge), ``node_value`` = ``V(b)`` (eq. 3), ``node_value_ready`` (False until the node has a
   value estimate: a leaf mean or a first backup), leaf-value sums of the simulations that
   stopped at the node, and ``node_contribution`` = the ``N(b) * V(b)`` last added to the parent
-  edge's ``edge_child_value_sum`` (so a backup updates the sum by a difference).
+  edge's ``edge_child_value_sum`` (so a backup updates the sum by a difference);
+  ``node_bound_sum``, the leaf values of every simulation that arrived at the node, only
+  with ``VOPPConfig.leaf_bound`` (its mean bounds the value the node passes up).
 * Per edge: ``edge_visits`` = ``N(b, a)`` (terminal outcomes included), ``edge_reward_sum``,
   ``edge_child_value_sum`` = ``sum_o N(b, a, o) V(b, a, o)``, ``edge_preference`` =
   ``Psi(b, a)`` (eq. 4), ``edge_num_children``.
@@ -66,7 +68,7 @@ DENSE_OBSERVATIONS = 16
 _NODE_FIELDS = (
     "node_parent_edge", "node_depth", "node_root", "node_visits", "node_value",
     "node_default_preference", "node_value_ready", "node_leaf_value_sum", "node_leaf_count",
-    "node_contribution", "node_edge_start", "node_num_edges", "node_observation",
+    "node_contribution", "node_edge_start", "node_num_edges", "node_observation", "node_bound_sum",
 )
 _EDGE_FIELDS = (
     "edge_node", "edge_action", "edge_visits", "edge_reward_sum", "edge_child_value_sum",
@@ -103,6 +105,7 @@ class VOPPTree:
     node_edge_start: torch.Tensor
     node_num_edges: torch.Tensor
     node_observation: torch.Tensor
+    node_bound_sum: torch.Tensor
     edge_node: torch.Tensor
     edge_action: torch.Tensor
     edge_visits: torch.Tensor
@@ -244,6 +247,7 @@ def empty_tree(
         node_edge_start=torch.zeros(node_cap, **long),
         node_num_edges=torch.zeros(node_cap, **long),
         node_observation=torch.zeros(node_cap, *observation_shape, dtype=observation_dtype, device=device),
+        node_bound_sum=torch.zeros(node_cap, **real),
         edge_node=torch.zeros(edge_cap, **long),
         edge_action=torch.zeros(edge_cap, **long),
         edge_visits=torch.zeros(edge_cap, **real),
