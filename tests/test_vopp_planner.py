@@ -495,6 +495,22 @@ def test_leaf_bound_clips_what_a_node_passes_up_at_its_mean_leaf_value(leaf_boun
         VOPPConfig(leaf_bound="max")
 
 
+def test_leaf_bound_model_reads_the_models_declaration():
+    model = CoinChain(num_actions=3, discount=0.9, action_bonus=1.0, leaf=5.0)
+    belief = model.initial_belief(100).unsqueeze(0)
+    model.leaf_value_bound = "upper"
+    _, info, tree = run(model, belief, num_iterations=3, num_simulations=200, max_depth=3, leaf_bound="model",
+                        return_tree=True)
+    _, upper_info, upper = run(model, belief, num_iterations=3, num_simulations=200, max_depth=3,
+                               leaf_bound="upper", return_tree=True)
+    n = tree.num_nodes
+    assert torch.equal(tree.node_contribution[:n], upper.node_contribution[:n])
+    assert info["root_value"].item() == upper_info["root_value"].item()
+    model.leaf_value_bound = "sideways"
+    with pytest.raises(ValueError, match="leaf_value_bound"):
+        run(model, belief, num_iterations=1, num_simulations=50, leaf_bound="model")
+
+
 def test_num_levels_counts_every_search_level():
     model = Tiger(seed=0)
     belief = model.initial_belief(500).unsqueeze(0)

@@ -305,6 +305,13 @@ class LearnedPOMDPModel(POMDPModel):
     def _is_success(self, state):
         return self.task_model._is_success(state)
 
+    @property
+    def leaf_value_bound(self) -> str:
+        """The task's, where its heuristic is the leaf (on learned states it is only as good as them)."""
+        if type(self.task_model)._leaf_value is POMDPModel._leaf_value:
+            return "none"
+        return self.task_model.leaf_value_bound
+
     def _leaf_value(self, state, depth, generator):
         if type(self.task_model)._leaf_value is POMDPModel._leaf_value:
             # The task has no heuristic of its own: roll out on the learned dynamics.

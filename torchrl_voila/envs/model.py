@@ -99,6 +99,11 @@ class POMDPModel(PicklableGenerators, abc.ABC):
     #: anywhere). Training records it: a learned model of such a problem draws its transition
     #: at temperature 0 (``LearnedPOMDPModel.transition_temperature``).
     deterministic_dynamics: bool = False
+    #: What :meth:`leaf_value` is known to be, for a planner's backup (VOPP's
+    #: ``leaf_bound="model"``): ``"upper"``, never below the value of the state's belief under
+    #: an optimal policy (a full-information value); ``"lower"``, the value of a policy that can
+    #: always be followed (so the belief's value is at least its mean); ``"none"``: neither.
+    leaf_value_bound: str = "none"
 
     def __init__(self, *, device: torch.device | str = "cpu", seed: int | None = 0) -> None:
         self.device = torch.device(device)

@@ -250,6 +250,9 @@ class Navigation(POMDPModel):
     state_leaf_roles = {"occupancy": "static", "known_obstacles": "static", "goal_distance": "derived"}
     #: row words of 13 cells (a learned model sees the 169 cell bits)
     state_bitmasks = {"occupancy": SIZE, "known_obstacles": SIZE}
+    #: the leaf is the particle's own known-map value (noise-free moves, no episode limit):
+    #: never below what a policy that must discover the map can get
+    leaf_value_bound = "upper"
 
     def __init__(
         self,

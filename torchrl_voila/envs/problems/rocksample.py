@@ -263,6 +263,13 @@ class RockSample(POMDPModel):
         return 3
 
     # ------------------------------------------------------------------ heuristic
+    @property
+    def leaf_value_bound(self) -> str:
+        """``"lower"`` for ``"exit"`` (a policy any belief can follow); ``"upper"`` for
+        ``"tour"``, which takes the rocks' states for granted (approximately: it is the greedy
+        tour, so where the greedy order is far from the best one it can fall below)."""
+        return "lower" if self.heuristic == "exit" else "upper"
+
     def _leaf_value(self, state, depth, generator):
         """``heuristic="exit"``: walk east at once. ``"tour"``: greedy full-information tour
         ("APPROX" in DESPOT), best truncation.

@@ -136,7 +136,8 @@ class VOPPConfig:
         leaf_bound: what the model's leaf value is known to be, for the backup
             (:func:`~torchrl_voila.planners.vopp.backup.backup_nodes`): ``"upper"`` caps the
             value a node passes up at the mean leaf value of the simulations that arrived at
-            it, ``"lower"`` raises it to at least that; ``"none"`` (default) leaves it alone.
+            it, ``"lower"`` raises it to at least that; ``"none"`` (default) leaves it alone;
+            ``"model"`` takes the model's declaration (``POMDPModel.leaf_value_bound``).
             Costs one leaf evaluation per simulated step.
         reuse_tree: :class:`VOPPPlanner` starts each call from the subtree of the last
             search under the executed action and the received observation
@@ -201,8 +202,8 @@ class VOPPConfig:
             raise ValueError(f"expansion must be one of {EXPANSIONS}, got {self.expansion!r}")
         if self.value_backup not in VALUE_BACKUPS:
             raise ValueError(f"value_backup must be one of {VALUE_BACKUPS}, got {self.value_backup!r}")
-        if self.leaf_bound not in LEAF_BOUNDS:
-            raise ValueError(f"leaf_bound must be one of {LEAF_BOUNDS}, got {self.leaf_bound!r}")
+        if self.leaf_bound not in (*LEAF_BOUNDS, "model"):
+            raise ValueError(f"leaf_bound must be one of {(*LEAF_BOUNDS, 'model')}, got {self.leaf_bound!r}")
         if self.final_action not in FINAL_ACTIONS:
             raise ValueError(f"final_action must be one of {FINAL_ACTIONS}, got {self.final_action!r}")
         if not 0 <= self.root_uniform_share <= 1 or not 0 <= self.final_visit_floor <= 1:
@@ -227,13 +228,14 @@ _DEVICE_SETTINGS = {
     # the tables and the variants tried). Navigation: an iteration of 12,000 simulations costs
     # little more than one of 1,000 there (the per-level overhead dominates); the uniform root
     # share over common particles makes the first iteration a paired one-step comparison of
-    # the actions; its leaf value is a full-information value, an upper bound, and capping the
-    # soft backup at it is what made the tree's return rise with the budget.
+    # the actions. leaf_bound="model" uses what a problem declares its leaf to be (Navigation:
+    # an upper bound; RockSample: a lower one for "exit", an upper one for "tour"); capping the
+    # soft backup at Navigation's is what made its return rise with the budget.
     "cpu": {
-        "default": dict(num_simulations=1000, num_particles=20_000),
+        "default": dict(num_simulations=1000, num_particles=20_000, leaf_bound="model"),
         "MARS": dict(num_simulations=4000),
         "Navigation": dict(num_simulations=12_000, depth_alpha=0.5, common_particles=True, root_uniform_share=1.0,
-                           final_action="q", leaf_bound="upper"),
+                           final_action="q"),
     },
     "cuda": {
         "default": dict(num_simulations=30_000, num_particles=100_000),
@@ -470,6 +472,9 @@ def _plan(model, belief, config, generator, step_seconds=None, tree=None):
     num_steps = torch.zeros(num_roots, dtype=torch.long, device=device)
     num_levels = 0
     first_iteration = iteration
+    leaf_bound = model.leaf_value_bound if config.leaf_bound == "model" else config.leaf_bound
+    if leaf_bound not in LEAF_BOUNDS:
+        raise ValueError(f"{model.name}.leaf_value_bound must be one of {LEAF_BOUNDS}, got {leaf_bound!r}")
     backup_seconds = 0.0  # the last backup's duration: the search stops early enough for one
     while True:
         depth = min(int(config.depth_beta * iteration**config.depth_alpha) + 1, max_depth)
@@ -484,10 +489,10 @@ def _plan(model, belief, config, generator, step_seconds=None, tree=None):
         record = simulate(tree, model, state, sim_root, depth, eta=config.eta, generator=generator,
                           single_expansion=config.expansion == "single", widening_k=config.widening_k,
                           widening_alpha=config.widening_alpha, deadline=search_deadline, synchronize=synchronize,
-                          root_actions=first_actions, leaf_bound=config.leaf_bound != "none")
+                          root_actions=first_actions, leaf_bound=leaf_bound != "none")
         backup_start = time.perf_counter()
         backup_tree(tree, record.touched, eta=config.eta, discount=float(model.discount),
-                    value_backup=config.value_backup, leaf_bound=config.leaf_bound)
+                    value_backup=config.value_backup, leaf_bound=leaf_bound)
         # A NaN or infinite reward or leaf value reaches the roots' values in this backup: one
         # check per iteration instead of one per level.
         root_values = tree.node_value[:num_roots]
