@@ -61,6 +61,30 @@ def test_loss_runs_on_a_batch_of_slices_and_trains_every_network():
     assert not (loss.target_qvalue_network_params == before).all()  # the soft update moved the targets
 
 
+def test_td_target_continues_the_history_of_the_current_step_pass():
+    """The next-step value of step t is the current-step pass's soft value at step t + 1 (same slice)."""
+    torch.manual_seed(0)
+    config = RSACConfig(**{**TINY.__dict__, "slice_len": 10, "batch_size": 20})  # whole 10-step episodes
+    model, nets, buffer = _filled_buffer(config)
+    loss, _ = make_loss(nets, model.num_actions, model.discount, config)  # targets = the online critics
+    batch = buffer.sample()
+    with set_recurrent_mode(True), torch.no_grad():
+        target = loss._compute_target(batch.clone())
+        rows = loss._compute_target(batch.reshape(2, 10).clone())  # the [slices, steps] path slice_loss takes
+        probs = nets.actor.get_dist(batch.clone()).probs
+    values = []
+    for i in range(2):
+        with loss.target_qvalue_network_params[i].to_module(loss.qvalue_network), set_recurrent_mode(True), \
+                torch.no_grad():
+            values.append(loss.qvalue_network(batch.clone())["action_value"])
+    soft_value = (probs * (torch.stack(values).min(0)[0] - loss._alpha * probs.log())).sum(-1)
+    next_value = (target - batch["next", "reward"].squeeze(-1)) / model.discount
+    inner = ~batch["is_init"].squeeze(-1)[1:]  # step t + 1 continues step t's slice
+    torch.testing.assert_close(next_value[:-1][inner], soft_value[1:][inner], rtol=1e-4, atol=1e-4)
+    assert inner.sum() >= 16
+    torch.testing.assert_close(rows.reshape(-1), target, rtol=1e-5, atol=1e-5)
+
+
 def test_recurrent_mode_restarts_at_is_init_from_the_stored_state():
     """In a slice, the LSTM restarts where is_init is set: the steps after it equal a run of that part alone."""
     torch.manual_seed(0)

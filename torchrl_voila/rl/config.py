@@ -41,10 +41,17 @@ class RSACConfig:
         tau: soft target update rate (``SoftUpdate(eps=1 - tau)``).
         target_entropy_weight: the target entropy as a fraction of the uniform policy's
             (``DiscreteSACLoss``; its default 0.98 keeps the policy near uniform).
-        alpha_init: initial temperature.
+        alpha_init: initial temperature. It should be of the order of the gaps between the
+            (scaled) Q-values: the temperature moves by at most about ``learning_rate`` in log
+            space per step, so one started far too low (0.1 on Tiger) lets the policy collapse
+            to a deterministic one in a few hundred steps, long before it can catch up.
         reward_scale: rewards are multiplied by this for learning (``RewardScaling``);
             evaluation reports the env's own rewards.
-        loss_function: the critics' regression loss (``"smooth_l1"``, ``"l2"``).
+        loss_function: the critics' regression loss (``"l2"``, ``"smooth_l1"``, ``"l1"``). Only
+            ``"l2"`` regresses to the mean of the TD targets: ``"smooth_l1"`` (TorchRL's
+            default) is a median-like fit of targets more than 1 apart, and learns that an
+            action paying +10 w.p. 0.85 and -100 otherwise (Tiger's door after one listen) is
+            worth about +10.
         grad_clip: gradient norm clip (``None``: none).
         eval_every: transitions between evaluations (and checkpoints).
         eval_episodes: episodes of each evaluation (run together in one batched env).
@@ -64,9 +71,9 @@ class RSACConfig:
     learning_starts: int = 1_000
     tau: float = 0.01
     target_entropy_weight: float = 0.2
-    alpha_init: float = 0.1
+    alpha_init: float = 1.0
     reward_scale: float = 1.0
-    loss_function: str = "smooth_l1"
+    loss_function: str = "l2"
     grad_clip: float | None = 10.0
     eval_every: int = 10_000
     eval_episodes: int = 100

@@ -275,7 +275,7 @@ def _update(loss, optimizer, target_updater, buffer, config, metrics) -> dict:
         # slices of episodes shorter than slice_len make a shorter batch: expected, not news every step
         warnings.filterwarnings("ignore", message="SliceSampler returned a short flat batch")
         batch = buffer.sample()
-    out = slice_loss(loss, batch)
+    out = slice_loss(loss, batch, config.slice_len)
     total = out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]
     if not torch.isfinite(total):
         raise FloatingPointError(f"recurrent SAC: a non-finite loss ({ {k: float(v) for k, v in out.items()} }); "
