@@ -179,7 +179,7 @@ def test_terminal_problem_rocksample():
     # At RockSample(7, 8)'s start (0, 3) with no rock underfoot, WEST (off the grid) and SAMPLE
     # both pay -100; walking east and exiting is worth 10 * 0.95**6 = 7.35 with the heuristic
     # leaf, so POMCP must avoid both and value the root above zero.
-    model = make_model("rocksample", n=7, k=8)
+    model = make_model("rocksample", n=7, k=8, heuristic="exit")
     planner = POMCPPlanner(model, num_simulations=300, num_particles=500, rollout="heuristic", seed=0)
     belief = model.initial_belief(500)
     action, info = planner.plan(belief)

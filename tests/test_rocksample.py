@@ -308,7 +308,9 @@ def test_leaf_value_lies_between_blind_east_and_the_mdp_value():
 
 
 def test_exit_heuristic_is_walking_east():
-    model = RockSample(7, 8, seed=0)  # the default heuristic
+    assert RockSample(7, 8).heuristic == "tour" and RockSample(7, 8).leaf_value_bound == "upper"
+    model = RockSample(7, 8, seed=0, heuristic="exit")
+    assert model.leaf_value_bound == "lower"
     gen = torch.Generator().manual_seed(0)
     state = make_state(
         model, torch.randint(7, (200, 2), generator=gen), torch.rand(200, 8, generator=gen) < 0.5,

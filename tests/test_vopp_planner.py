@@ -105,13 +105,18 @@ def test_rocksample_value_rises_toward_the_optimum_from_the_exit_heuristic():
     # tree finds rocks worth checking and sampling.
     from torchrl_voila.envs import make_model
 
-    model = make_model("rocksample", n=7, k=8, seed=0)
+    model = make_model("rocksample", n=7, k=8, seed=0, heuristic="exit")
     belief = model.initial_belief(4000).unsqueeze(0)
-    few = run(model, belief, num_iterations=5, num_simulations=1000)[1]["root_value"].item()
-    more = run(model, belief, num_iterations=60, num_simulations=1000)[1]["root_value"].item()
+    few = run(model, belief, num_iterations=5, num_simulations=1000, leaf_bound="none")[1]["root_value"].item()
+    more = run(model, belief, num_iterations=60, num_simulations=1000, leaf_bound="none")[1]["root_value"].item()
     blind_east = 10 * 0.95**6
     assert abs(few - blind_east) < 1.5
     assert blind_east + 3.0 < more < 21.4
+    # The exit leaf is a lower bound (the CPU default leaf_bound="model" reads "lower"): no node
+    # passes up less than its mean exit value, so the few-iteration estimate starts higher,
+    # and stays below the optimum.
+    bounded = run(model, belief, num_iterations=5, num_simulations=1000)[1]["root_value"].item()
+    assert few < bounded < 21.4
 
 
 # ---------------------------------------------------------------------- small hand-made models

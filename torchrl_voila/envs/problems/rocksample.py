@@ -34,12 +34,12 @@ FIRST_CHECK = 5
 BAD, GOOD, NONE = 0, 1, 2
 
 EXIT_REWARD = 10.0
-#: Leaf heuristics: ``"exit"`` (walk east at once: DESPOT's lower bound, which assumes no
-#: information) or ``"tour"`` (greedy full-information tour, optimistic). Measured with VOPP
-#: (4 iterations x 500 simulations per step, seeds 100-105): "exit" 14.0 in about 15 steps per
-#: episode, "tour" 5.8 with 5 of 6 episodes running the full 90 steps: a leaf that takes the
-#: rocks' states for granted makes one more CHECK always look better than leaving. With 20 x
-#: 1,000 the two are close (15.5 and 16.6), but "tour" episodes last 45-90 steps.
+#: Leaf heuristics: ``"tour"`` (the default: greedy full-information tour, optimistic) or
+#: ``"exit"`` (walk east at once: DESPOT's lower bound, which assumes no information). With
+#: VOPP's leaf bound (``leaf_value_bound``) the tour is the better leaf: 17.4 against 15.2 at
+#: 0.1 s/step over 50 episodes (docs/results.md). Without it, a leaf that takes the rocks'
+#: states for granted makes one more CHECK always look better than leaving (9.8, most
+#: episodes running the full 90 steps).
 HEURISTICS = ("exit", "tour")
 ILLEGAL_REWARD = -100.0
 GOOD_ROCK_REWARD = 10.0
@@ -68,8 +68,8 @@ class RockSample(POMDPModel):
         discount: discount factor (DESPOT default 0.95).
         max_episode_steps: truncation length (DESPOT ``sim_len`` 90).
         half_efficiency_distance: distance at which a CHECK is right with probability 0.75.
-        heuristic: leaf value: ``"exit"`` (default: walk east at once, ``10 * gamma ** (n - 1 - x)``)
-            or ``"tour"`` (the greedy full-information tour of :meth:`_leaf_value`).
+        heuristic: leaf value: ``"tour"`` (default: the greedy full-information tour of
+            :meth:`_leaf_value`) or ``"exit"`` (walk east at once, ``10 * gamma ** (n - 1 - x)``).
         device: where the model's tensors live.
         seed: seed of the model's generator; for non-standard sizes also of the rock layout.
 
@@ -99,7 +99,7 @@ class RockSample(POMDPModel):
         max_episode_steps: int = 90,
         *,
         half_efficiency_distance: float = 20.0,
-        heuristic: str = "exit",
+        heuristic: str = "tour",
         device="cpu",
         seed: int | None = 0,
     ) -> None:
