@@ -83,13 +83,15 @@ def main() -> None:
     parser.add_argument("--robot", default="base")
     parser.add_argument("--policies", nargs="+", default=["oracle", "random"])
     parser.add_argument("--episodes", type=int, default=50)
+    parser.add_argument("--wall-configs", type=int, nargs="+", default=[1, 2, 3, 4, 5],
+                        help="LeggedNavigation's configurations to run")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", help="write the rows here")
     args = parser.parse_args()
     torch.set_num_threads(1)
     rows = []
     for problem in args.problems:
-        configs = [1, 2, 3, 4, 5] if problem == "legged_navigation" else [None]
+        configs = args.wall_configs if problem == "legged_navigation" else [None]
         for policy in args.policies:
             for config in configs:
                 row = run(problem, config, args.robot, args.episodes, policy, args.seed)

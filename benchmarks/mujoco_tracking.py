@@ -9,8 +9,16 @@ pose against the unicycle prediction from the decision's start, and whether the 
 upright (torso z axis within 30 degrees of vertical). The first decision starts from rest, so
 it is reported apart ("from rest") from the others ("walking").
 
+``--falls N`` adds a stress test: ``--rollouts`` x 8 robots near the open ground, facing
+anywhere, take N decisions of uniformly random commands; it reports the fraction whose torso
+ever tilted more than 30 and more than 60 degrees from upright (the latter: fallen over).
+``--robot-option KEY=VALUE`` passes the robot's arguments (e.g. the quadruped's old trot:
+``gait=trot reach_gain=0 swing_lift=1.3 max_amplitude=0.45 heading_feedback=0.5 stance_lift=0.4``,
+``stance_lift=0.2`` in TargetFinding).
+
     python benchmarks/mujoco_tracking.py --problem legged_navigation --robot quadruped
     python benchmarks/mujoco_tracking.py --problem target_finding --robot quadruped --json tf.json
+    python benchmarks/mujoco_tracking.py --problem legged_navigation --falls 30 --rollouts 8
 """
 from __future__ import annotations
 
@@ -80,6 +88,36 @@ def track(model, problem: str, decisions: int, rollouts: int, seed: int) -> list
     return rows
 
 
+def falls(model, problem: str, robots: int, decisions: int, seed: int) -> dict:
+    """Fractions of ``robots`` that tilted past 30 and 60 degrees under random commands."""
+    from torchrl_voila.envs.mujoco.geometry import rotation_from_6d
+
+    generator = torch.Generator().manual_seed(seed)
+    state = model.initial_belief(robots, generator=generator)["state"]
+    x, y = OPEN_GROUND[problem]
+    xy = torch.tensor([[x, y]]) + 0.3 * (2 * torch.rand(robots, 2, generator=generator) - 1)
+    heading = math.pi * (2 * torch.rand(robots, generator=generator) - 1)
+    for key, value in model.robot.initial_state(xy, heading).items():
+        state.set(key, value)
+    worst = torch.zeros(robots)
+    for _ in range(decisions):
+        action = torch.randint(model.num_actions, (robots,), generator=generator)
+        state = model.step(TensorDict({"state": state, "action": action}, batch_size=[robots]),
+                           generator=generator)["next", "state"]
+        tilt = torch.rad2deg(torch.arccos(rotation_from_6d(state["orientation"])[:, 2, 2].clamp(-1, 1)))
+        worst = torch.maximum(worst, tilt)
+    return {"robots": robots, "decisions": decisions, "tilted_30": float((worst > 30).float().mean()),
+            "fallen_60": float((worst > 60).float().mean())}
+
+
+def _option(text: str):
+    key, _, value = text.partition("=")
+    try:
+        return key, float(value)
+    except ValueError:
+        return key, value
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--problem", default="legged_navigation", choices=sorted(OPEN_GROUND))
@@ -87,12 +125,16 @@ def main() -> None:
     parser.add_argument("--decisions", type=int, default=6)
     parser.add_argument("--rollouts", type=int, default=8)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--falls", type=int, default=0, help="decisions of the random-command stress test (0: none)")
+    parser.add_argument("--robot-option", action="append", default=[], metavar="KEY=VALUE",
+                        help="an argument of the robot (repeatable)")
     parser.add_argument("--json", help="write the rows here")
     args = parser.parse_args()
     torch.set_num_threads(1)
     from torchrl_voila.envs import make_model
 
-    model = make_model(args.problem, robot=args.robot, seed=args.seed)
+    options = dict(_option(text) for text in args.robot_option)
+    model = make_model(args.problem, robot=args.robot, seed=args.seed, robot_options=options)
     rows = track(model, args.problem, args.decisions, args.rollouts, args.seed)
     print(f"{args.problem}, robot={args.robot}: {args.rollouts} rollouts x {args.decisions} decisions of "
           f"{model.commands.decision_time} s per command")
@@ -102,6 +144,11 @@ def main() -> None:
               f"{row['rate_mean']:+.2f} rad/s (cmd {row['commanded_rate']:+.2f}, |err| {row['rate_abs_error']:.2f})  "
               f"pose err {row['position_error']:.3f} m {row['heading_error']:.3f} rad  upright {row['upright']:.2f}",
               flush=True)
+    if args.falls:
+        row = falls(model, args.problem, 8 * args.rollouts, args.falls, args.seed)
+        rows.append(row)
+        print(f"random commands: {row['robots']} robots x {row['decisions']} decisions: tilted past 30 deg "
+              f"{row['tilted_30']:.2f}, past 60 deg (fallen) {row['fallen_60']:.2f}", flush=True)
     if args.json:
         from torchrl_voila.io.atomic import atomic_write_json
 

@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from torchrl_voila.envs import make
+from torchrl_voila.envs.mujoco.commands import TURN_LEFT, TURN_RIGHT
 from torchrl_voila.envs.mujoco.oracle import OraclePolicy, distance_field
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -40,3 +41,18 @@ def test_oracle_needs_the_true_state():
     env = make("target_finding", batch_size=[1], seed=0, num_threads=0)
     with pytest.raises(KeyError, match="expose_state=True"):
         OraclePolicy(env.model)(env.reset())
+
+
+def test_oracle_backs_off_a_wall_it_has_drifted_close_to():
+    # Wall A of configuration 2 spans y in [-4, 10] at x = -3 (faces at -3.15 and -2.85). A base
+    # robot at x = -3.6, y = 3 facing it is clear of it (0.45 m > 0.4 + 0.02) but inside the
+    # oracle's inflated margin (0.4 + 0.2 m), so every two-command sequence ends in an occupied
+    # cell. The oracle must then turn away, not drive forward into the wall.
+    env = make("legged_navigation", wall_config=2, expose_state=True, seed=0, num_threads=0)
+    model = env.model
+    state = model.initial_belief(2, generator=torch.Generator().manual_seed(0))["state"]
+    for key, value in model.robot.initial_state(torch.tensor([[-3.6, 3.0], [-3.6, 3.0]]), torch.tensor([0.0, 0.3])).items():
+        state.set(key, value)
+    assert not model.reward_and_termination(state, torch.zeros(2, dtype=torch.long), state)[1].any()  # no collision yet
+    actions = OraclePolicy(model).act(state)
+    assert set(actions.tolist()) <= {TURN_LEFT, TURN_RIGHT}, actions

@@ -1,4 +1,7 @@
-"""Episode pictures of the robot problems: the recorder, the strip, and `voila bench --render`."""
+"""Episode pictures of the robot problems: the recorder, the strip, `voila bench --render` and
+`voila eval --render`."""
+import struct
+
 import numpy as np
 import pytest
 import torch
@@ -10,6 +13,13 @@ from torchrl_voila.envs.mujoco.episode_picture import EpisodeRecorder, episode_s
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def png_size(path) -> tuple[int, int]:
+    """``(width, height)`` from a PNG's header chunk (it follows the 8-byte signature)."""
+    data = path.read_bytes()
+    assert data[:8] == PNG_MAGIC and data[12:16] == b"IHDR"
+    return struct.unpack(">II", data[16:24])
 
 
 def recorded(problem, steps=3, **kwargs):
@@ -54,9 +64,40 @@ def test_bench_render_writes_a_strip_per_cell_and_refuses_other_problems(tmp_pat
                    "--episodes", "1", "--max-steps", "2", "--out", str(out), "--no-progress", "--render",
                    "--problem-kwargs", "num_threads=0"])
     assert status == 0
-    assert (out / "episode_random_0.01s.png").read_bytes()[:8] == PNG_MAGIC
+    assert png_size(out / "episode_random_0.01s.png") == (512, 256)  # top view beside the lidar scan
     capsys.readouterr()
     status = main(["bench", "--problem", "tiger", "--planner", "random", "--episodes", "1",
                    "--out", str(tmp_path / "tiger"), "--no-progress", "--render"])
     assert status == 2
     assert "--render draws the MuJoCo robot problems" in capsys.readouterr().err
+
+
+@pytest.mark.filterwarnings("ignore:ParticleFilter.*particle depletion")  # an untrained model
+def test_eval_render_writes_the_first_episode_strip(tmp_path):
+    # An untrained tiny learned model of TargetFinding: eval plays one 2-step episode with it,
+    # then --render replays that episode and draws it.
+    from torchrl_voila.data.codec import SpecCodec, state_codecs
+    from torchrl_voila.envs import LearnedPOMDPModel
+    from torchrl_voila.envs.mujoco import TargetFinding
+    from torchrl_voila.modules import Generator, LikelihoodModel
+
+    problem = {"name": "target_finding", "kwargs": {"max_episode_steps": 2, "num_threads": 0}}
+    task = TargetFinding(seed=0, **problem["kwargs"])
+    codecs, obs_dim = state_codecs(task), SpecCodec(task.observation_spec).dim
+    tiny = dict(hidden_dim=8, num_layers=1, num_actions=task.num_actions)
+    kwargs = {
+        "transition_generator": dict(sample_dim=codecs.target.dim, cond_dim=codecs.input.dim, **tiny),
+        "observation_generator": dict(sample_dim=obs_dim, cond_dim=codecs.input.dim, **tiny),
+        "likelihood": dict(state_dim=codecs.input.dim, obs_dim=obs_dim, **tiny),
+    }
+    torch.manual_seed(0)
+    model = LearnedPOMDPModel(task, Generator(**kwargs["transition_generator"]), Generator(**kwargs["observation_generator"]),
+                              LikelihoodModel(**kwargs["likelihood"]), network_kwargs=kwargs, problem=problem)
+    path = tmp_path / "learned_model.pt"
+    model.save(path)
+    picture = tmp_path / "pictures" / "episode.png"
+    status = main(["eval", "--run", str(path), "--episodes", "1", "--budget", "1", "--num-iterations", "1",
+                   "--num-particles", "8", "--num-simulations", "4", "--no-progress", "--out", str(tmp_path / "eval.json"),
+                   "--render", str(picture)])
+    assert status == 0
+    assert png_size(picture) == (512, 256)

@@ -95,10 +95,10 @@ def test_steps_batched_deterministic_and_upright_under_each_command(legged):
     assert torch.allclose(batch[1:2]["position"], alone["position"], atol=1e-6)
 
 
-@pytest.mark.parametrize("command, tolerance", [(FORWARD, 0.35), (SLOW_FORWARD, 0.2)])
+@pytest.mark.parametrize("command, tolerance", [(FORWARD, 0.45), (SLOW_FORWARD, 0.2)])
 def test_tracks_forward_commands(legged, command, tolerance):
-    """Walking (after the first decision from rest), the mean forward speed is within 35 % of
-    ``forward`` (1 m/s: the trot saturates near 0.7 m/s) and 20 % of ``slow_forward``, and the
+    """Walking (after the first decision from rest), the mean forward speed is within 45 % of
+    ``forward`` (1 m/s: the walk saturates near 0.6 m/s) and 20 % of ``slow_forward``, and the
     heading drifts less than 0.25 rad per decision on average (the tracking benchmark's
     numbers are in docs/problems.md)."""
     n, t = 4, legged.commands.decision_time

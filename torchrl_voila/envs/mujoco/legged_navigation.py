@@ -20,7 +20,7 @@ Chosen values (defaults; see :class:`LeggedNavigation`'s arguments):
 
 * Robot: footprint radius 0.4 m, camera 0.6 m above the ground looking ahead (90 degree
   field of view), ``robot="base"`` (the floating base) or ``"quadruped"`` (dm-control's
-  quadruped scaled to the footprint, with a scripted trot)
+  quadruped scaled to the footprint, on a scripted walking gait)
   (:mod:`~torchrl_voila.envs.mujoco.robots`, :mod:`~torchrl_voila.envs.mujoco.quadruped`).
 * Commands (:mod:`~torchrl_voila.envs.mujoco.commands`): forward 1.0 m/s, slow forward
   0.5 m/s, turns in place at 1.0 rad/s, arcs at 0.7 m/s and 0.6 rad/s; each tracked for
@@ -155,7 +155,7 @@ class LeggedNavigation(RobotProblem):
         wall_config: ``None`` (uniform over the five), one configuration, or several
             (:func:`parse_wall_configs`).
         robot: ``"base"`` (velocity-tracking floating base) or ``"quadruped"`` (dm-control's
-            quadruped walking a scripted trot; its joints join the state).
+            quadruped on a scripted walking gait; its joints join the state).
         start_region: ``(x_low, x_high, y_low, y_high)`` of the uniform start position.
         initial_yaw: the known start heading (rad), or ``None`` for a uniform heading (data).
         pixel_noise, likelihood_std: observation noise and the filter's likelihood width (grey levels).
@@ -163,6 +163,7 @@ class LeggedNavigation(RobotProblem):
         forward_speed, turn_rate, decision_time, actuation_noise: the commands.
         discount, max_episode_steps: as usual.
         num_threads: physics threads.
+        robot_options: further arguments of the robot (e.g. the quadruped's ``gait``).
 
     Examples:
         >>> model = LeggedNavigation(wall_config=2, seed=0)
@@ -188,6 +189,7 @@ class LeggedNavigation(RobotProblem):
         wall_config=None,
         robot: str = "base",
         *,
+        robot_options: dict | None = None,
         start_region: Sequence[float] = START_REGION,
         initial_yaw: float | None = 0.0,
         pixel_noise: float = 4.0,
@@ -223,7 +225,7 @@ class LeggedNavigation(RobotProblem):
         self._robot_name = robot
         super().__init__(
             robot=robot,
-            robot_kwargs={"radius": 0.4, "camera_height": 0.6, "sensor_height": 0.4},
+            robot_kwargs={**{"radius": 0.4, "camera_height": 0.6, "sensor_height": 0.4}, **(robot_options or {})},
             commands=CommandSet(forward_speed, turn_rate, decision_time),
             actuation_noise=tuple(actuation_noise),
             discount=discount,

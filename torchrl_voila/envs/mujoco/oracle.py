@@ -9,7 +9,10 @@ POMDP solver (it never looks at an observation). For each state:
 2. every sequence of ``horizon`` commands is predicted with the commands' ideal kinematics
    (:meth:`~torchrl_voila.envs.mujoco.commands.CommandSet.unicycle`);
 3. the first command of the sequence that ends nearest the goal (by the distance field)
-   without entering an occupied cell is executed.
+   without entering an occupied cell is executed. When every sequence enters one (tracking
+   error has carried the robot into the inflation margin), the one whose deepest point is
+   nearest a free cell is executed instead (a second field: the distance to the free cells),
+   so the robot turns away from the obstacle rather than pressing on into it.
 
 Distance fields are cached per scene (LeggedNavigation's five wall configurations;
 TargetFinding's box and target places), so an episode computes its field once.
@@ -74,8 +77,10 @@ class OraclePolicy(TensorDictModuleBase):
         model: a :class:`~torchrl_voila.envs.mujoco.problem.RobotProblem` (``scene_rectangles``,
             ``goal_circles``, ``world_bounds``, ``commands``).
         cell: grid cell size (m).
-        clearance: extra inflation beyond the footprint radius (m); default half the radius
-            (room for actuation noise, and still a way behind TargetFinding's boxes).
+        clearance: extra inflation beyond the footprint radius (m); default the robot's
+            ``oracle_clearance`` times the radius (half of it for the base: room for actuation
+            noise, and still a way behind TargetFinding's boxes; all of it for the quadruped,
+            whose decisions land farther off the commands' arcs).
         horizon: commands looked ahead.
 
     The env must expose the state (``make(..., expose_state=True)``).
@@ -96,7 +101,7 @@ class OraclePolicy(TensorDictModuleBase):
         x_lo, x_hi, y_lo, y_hi = model.world_bounds
         self.model = model
         self.cell = float(cell if cell is not None else max(x_hi - x_lo, y_hi - y_lo) / 100)
-        self.clearance = float(0.5 * model.robot.radius if clearance is None else clearance)
+        self.clearance = float(model.robot.oracle_clearance * model.robot.radius if clearance is None else clearance)
         self.horizon = int(horizon)
         self.shape = (math.ceil((y_hi - y_lo) / self.cell), math.ceil((x_hi - x_lo) / self.cell))
         ys = y_lo + self.cell * (torch.arange(self.shape[0]) + 0.5)
@@ -107,6 +112,8 @@ class OraclePolicy(TensorDictModuleBase):
         self._cache: dict[bytes, tuple[torch.Tensor, torch.Tensor]] = {}
 
     def _scene_field(self, rectangles: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(distance to the goal, distance to a free cell)`` grids of one scene (m; the
+        second is 0 on the free cells)."""
         key = rectangles.cpu().numpy().tobytes() + goal.cpu().numpy().tobytes()
         if key not in self._cache:
             x_lo, x_hi, y_lo, y_hi = self.model.world_bounds
@@ -118,7 +125,8 @@ class OraclePolicy(TensorDictModuleBase):
             in_goal = (c - torch.tensor([gx, gy])).norm(dim=-1) <= 0.8 * radius
             shape = (1, *self.shape)
             field = distance_field(free.reshape(shape), in_goal.reshape(shape), self.cell)[0]
-            self._cache[key] = (free.reshape(self.shape), field)
+            escape = distance_field(torch.ones(shape, dtype=torch.bool), free.reshape(shape), self.cell)[0]
+            self._cache[key] = (field, escape)
         return self._cache[key]
 
     def _lookup(self, grid: torch.Tensor, xy: torch.Tensor, outside) -> torch.Tensor:
@@ -139,18 +147,21 @@ class OraclePolicy(TensorDictModuleBase):
         actions = torch.empty(xy.shape[0], dtype=torch.long)
         num = self.sequences.shape[0]
         for row in range(xy.shape[0]):  # one scene per row; the candidates are batched
-            free, field = self._scene_field(rectangles[row], goals[row])
+            field, escape = self._scene_field(rectangles[row], goals[row])
             pose_xy, pose_yaw = xy[row].expand(num, 2), yaw[row].expand(num)
-            blocked = torch.zeros(num, dtype=torch.bool)
+            deepest = torch.zeros(num)  # how far into the occupied cells each sequence reaches
             for depth in range(self.horizon):
                 start = pose_xy
                 pose_xy, pose_yaw = commands.unicycle(pose_xy, pose_yaw, self.sequences[:, depth])
                 midway = 0.5 * (start + pose_xy)
-                blocked |= ~self._lookup(free, pose_xy, False) | ~self._lookup(free, midway, False)
-            cost = torch.where(blocked, math.inf, self._lookup(field, pose_xy, math.inf))
-            # Leaving an occupied cell (after actuation noise) beats standing still in it.
+                deepest = torch.maximum(deepest, torch.maximum(self._lookup(escape, pose_xy, math.inf),
+                                                               self._lookup(escape, midway, math.inf)))
+            to_goal = self._lookup(field, pose_xy, math.inf)
+            cost = torch.where(deepest > 0, math.inf, to_goal)
             if torch.isinf(cost).all():
-                cost = self._lookup(field, pose_xy, math.inf).nan_to_num(posinf=1e9)
+                # Inside the margin already: the sequence that goes least deep (ties: nearest
+                # the goal, a tie-break below one cell), not whatever the first one drives into.
+                cost = deepest + 1e-4 * to_goal.clamp(max=1e3)
             actions[row] = self.sequences[int(torch.argmin(cost)), 0]
         return actions.to(self.model.device)
 

@@ -1,4 +1,4 @@
-"""``robot="quadruped"``: dm-control's quadruped, scaled to the task, walking a scripted trot.
+"""``robot="quadruped"``: dm-control's quadruped, scaled to the task, on a scripted walking gait.
 
 The body is the quadruped that ships inside ``dm_control`` (``dm_control/suite/quadruped.xml``,
 read from the installed package; nothing is downloaded): a torso with four legs of hip yaw,
@@ -17,17 +17,25 @@ Changes to dm-control's model, and why:
 * Its sensors, cameras, lights and range-finder sites are dropped (the task adds its own
   camera and lidar mount); its geoms collide with the scene but not with each other.
 
-**Gait controller** (:meth:`QuadrupedRobot.execute`): a trot, diagonal legs in phase, period
-``gait_period``. In stance each hip yaw sweeps linearly from ``+A_leg`` to ``-A_leg`` (the
-toes push the body), in swing it returns on a half cosine while the ``lift`` servo raises the
-toe by a half sine. The amplitude of each leg is
+**Gait controller** (:meth:`QuadrupedRobot.execute`): a walk (``gait="walk"``, the default: one
+leg swings at a time, in the order back-left, front-left, back-right, front-right, a quarter
+period apart, so three feet always stand) or a trot (``gait="trot"``: diagonal legs together,
+two feet stand), period ``gait_period``. In stance each hip yaw sweeps linearly from ``+A_leg``
+to ``-A_leg`` (the toes push the body), in swing it returns on a half cosine while the ``lift``
+servo raises the toe by a half sine. The amplitude of each leg is
 ``A_leg = -a_forward * sign(sin theta_leg) + a_turn`` (``theta_leg`` the leg's mounting angle,
 45, -45, -135, 135 degrees), so ``a_forward`` walks straight ahead and ``a_turn`` turns on the
-spot. Both start each decision from a feed-forward of the command and are corrected after
-every half period (one stance of a diagonal pair) by integral feedback on the body velocity
-measured over that half period (forward speed and yaw rate in the body frame):
-``a += gain * (commanded - measured)``; the turn also steers back half of the heading the
-decision has lost against the commanded yaw rate's integral. A decision is a whole number of gait periods, so every
+spot. A hip-yaw sweep moves a toe on a circle about its hip, i.e. diagonally at these mounting
+angles: as much sideways as backwards. So that the forward stroke runs along the body's axis,
+the ``extend`` servo lengthens the leg (front legs at the stroke's start, back legs at its end)
+by ``reach_gain * a_forward`` times the sweep. Why: with the toes slipping sideways, the trot
+rolled the body +-15 degrees each step and 88 % of the robots fell over within 40 decisions of
+random commands; the walk with the reach term kept all 64 upright (docs/problems.md). Both
+amplitudes start each decision from a feed-forward of the command and are corrected after
+every half period by integral feedback on the body velocity measured over that half period
+(forward speed and yaw rate in the body frame): ``a += gain * (commanded - measured)``; the
+turn also steers back (a fraction ``heading_feedback`` of) the heading the decision has lost
+against the commanded yaw rate's integral. A decision is a whole number of gait periods, so every
 decision starts at the same gait phase and the gait adds no hidden state. The physics of each
 half period is one :func:`mujoco.rollout` call over the whole batch.
 """
@@ -52,8 +60,12 @@ __all__ = ["QuadrupedRobot", "quadruped_xml_path"]
 LEGS = ("front_left", "front_right", "back_right", "back_left")
 _MOUNT = np.radians([45.0, -45.0, -135.0, 135.0])
 _FORWARD_SIGN = np.sign(np.sin(_MOUNT))
-#: Trot: the diagonal pairs (front-left, back-right) and (front-right, back-left) half a period apart.
-_PHASE_OFFSET = np.array([0.0, 0.5, 0.0, 0.5])
+#: ``gait``: each leg's phase offset (fraction of a period, legs as :data:`LEGS`) and the duty
+#: factor (the fraction of a period a foot stands). The walk swings one leg at a time
+#: (back-left, front-left, back-right, front-right); the trot swings diagonal pairs.
+GAITS = {"walk": ((0.25, 0.75, 0.5, 0.0), 0.75), "trot": ((0.0, 0.5, 0.0, 0.5), 0.5)}
+#: ``sign(cos theta_leg)``: front legs reach out at the start of a forward stroke, back legs at its end.
+_REACH_SIGN = np.sign(np.cos(_MOUNT))
 #: Radius of dm-control's standing quadruped (toe circle plus toe) at scale 1 (m).
 NATURAL_RADIUS = 0.92
 #: Camera orientation looking along the torso's +x, image up = +z (MuJoCo cameras look along
@@ -148,17 +160,20 @@ def standing_pose(scale: float, timestep: float, stance_lift: float) -> tuple[fl
 
 
 class QuadrupedRobot(Robot):
-    """dm-control's quadruped with a scripted, velocity-feedback trot (see the module docstring).
+    """dm-control's quadruped with a scripted, velocity-feedback gait (see the module docstring).
 
     Args:
         radius, camera_height, sensor_height, camera_fovy: as :class:`~torchrl_voila.envs.mujoco.robots.Robot`;
             the body is scaled to ``radius``.
-        gait_period: one trot cycle (s); a decision must be a whole number of them.
+        gait: ``"walk"`` (one leg swings at a time) or ``"trot"`` (diagonal pairs); :data:`GAITS`.
+        gait_period: one gait cycle (s); a decision must be a whole number of them.
         stance_lift, swing_lift: the ``lift`` servo's stance target and how far a swing
             lowers it (dm-control's ``lift``: positive pushes the toe down). The default
-            stance crouches more as the body shrinks: 0.4 from scale 0.43 up (LeggedNavigation),
-            0.2 at 0.27 and below (TargetFinding), linear between; the taller stance walks faster
-            but tipped the smaller body (``benchmarks/mujoco_tracking.py``).
+            stance crouches more as the body shrinks: 0.3 from scale 0.43 up (LeggedNavigation),
+            0.1 at 0.27 and below (TargetFinding), linear between; a taller stance tipped the
+            walking robot over (32 % of TargetFinding's at 0.3).
+        reach_gain: ``extend`` servo offset per rad of forward amplitude, times the sweep, that
+            straightens the toes' stroke (0: the pure hip-yaw sweep).
         forward_gain, turn_gain: feed-forward yaw amplitudes (rad) per m/s of forward speed
             (at scale 1; it grows as ``1 / sqrt(scale)``) and per rad/s of yaw rate.
         feedback: integral gain of the half-period correction (fraction of the feed-forward gain).
@@ -176,12 +191,18 @@ class QuadrupedRobot(Robot):
     name = "quadruped"
     num_joints = 16
     timestep = 0.005
+    #: Its decisions land 0.1-0.3 m off the ideal arcs (half the radius: 20 % oracle success in
+    #: wall configuration 1, the whole radius: 70 %, 10 episodes).
+    oracle_clearance = 1.0
 
     def __init__(self, radius: float, camera_height: float, sensor_height: float, camera_fovy: float = 90.0, *,
-                 gait_period: float = 0.25, stance_lift: float | None = None, swing_lift: float = 1.3,
-                 forward_gain: float = 0.25, turn_gain: float = 0.075, feedback: float = 0.5,
-                 heading_feedback: float = 0.5, max_amplitude: float = 0.45) -> None:
+                 gait: str = "walk", gait_period: float = 0.25, stance_lift: float | None = None,
+                 swing_lift: float = 1.0, reach_gain: float = 1.5, forward_gain: float = 0.25,
+                 turn_gain: float = 0.075, feedback: float = 0.5, heading_feedback: float = 1.0,
+                 max_amplitude: float = 0.3) -> None:
         super().__init__(radius, camera_height, sensor_height, camera_fovy)
+        if gait not in GAITS:
+            raise ValueError(f"unknown gait {gait!r}; expected one of {tuple(GAITS)}")
         for name, value in (("gait_period", gait_period), ("forward_gain", forward_gain),
                             ("turn_gain", turn_gain), ("max_amplitude", max_amplitude)):
             if not value > 0:
@@ -191,7 +212,10 @@ class QuadrupedRobot(Robot):
                 raise ValueError(f"{name} must be non-negative, got {value}")
         self.scale = self.radius / NATURAL_RADIUS
         if stance_lift is None:
-            stance_lift = float(np.interp(self.scale, [0.27, 0.43], [0.2, 0.4]))
+            stance_lift = float(np.interp(self.scale, [0.27, 0.43], [0.1, 0.3]))
+        self.gait = gait
+        self.phase_offset, self.duty_factor = np.array(GAITS[gait][0]), GAITS[gait][1]
+        self.reach_gain = float(reach_gain)
         self.gait_period = float(gait_period)
         self.stance_lift, self.swing_lift = float(stance_lift), float(swing_lift)
         self.forward_gain = float(forward_gain) / math.sqrt(self.scale)
@@ -261,17 +285,19 @@ class QuadrupedRobot(Robot):
 
     # ------------------------------------------------------------------ control
     def gait_controls(self, a_forward: np.ndarray, a_turn: np.ndarray, start: float, steps: int) -> np.ndarray:
-        """Servo targets ``[N, steps, 12]`` of the trot from gait time ``start`` (s), for
+        """Servo targets ``[N, steps, 12]`` of the gait from gait time ``start`` (s), for
         amplitudes ``a_forward``, ``a_turn`` ``[N]`` held over the steps."""
         amplitude = -a_forward[:, None] * _FORWARD_SIGN + a_turn[:, None]  # [N, 4]
         t = start + self.timestep * np.arange(steps)
-        phase = (t[:, None] / self.gait_period + _PHASE_OFFSET) % 1.0  # [S, 4]
-        stance = phase < 0.5
-        progress = np.where(stance, phase, phase - 0.5) * 2.0
-        sweep = np.where(stance, 1.0 - 2.0 * progress, -np.cos(math.pi * progress))
+        phase = (t[:, None] / self.gait_period + self.phase_offset) % 1.0  # [S, 4]
+        duty = self.duty_factor
+        stance = phase < duty
+        progress = np.where(stance, phase / duty, (phase - duty) / (1.0 - duty))
+        sweep = np.where(stance, 1.0 - 2.0 * progress, -np.cos(math.pi * progress))  # +1 -> -1 -> +1
         yaw = amplitude[:, None, :] * sweep[None]  # [N, S, 4]
         lift = np.broadcast_to(self.stance_lift - self.swing_lift * np.where(stance, 0.0, np.sin(math.pi * progress)), yaw.shape)
-        controls = np.stack([yaw, lift, np.zeros_like(yaw)], -1).reshape(yaw.shape[0], steps, 12)
+        extend = (self.reach_gain * a_forward[:, None] * _REACH_SIGN)[:, None, :] * sweep[None]
+        controls = np.stack([yaw, lift, extend], -1).reshape(yaw.shape[0], steps, 12)
         return np.clip(controls, _CTRL_LOW, _CTRL_HIGH)
 
     def execute(self, sim: BatchSimulator, qpos, qvel, command, decision_time, mocap_pos):
@@ -289,7 +315,7 @@ class QuadrupedRobot(Robot):
         start_yaw, heading_error = _heading(qpos), np.zeros_like(w_cmd)
         for half in range(halves):
             before_xy, before_yaw = qpos[:, :2].copy(), _heading(qpos)
-            # The heading term steers back half of the heading the decision has lost so far.
+            # The heading term steers back (a fraction of) the heading the decision has lost so far.
             turn = a_turn + self.turn_gain * self.heading_feedback * heading_error / dt
             controls = self.gait_controls(np.clip(a_forward, -limit, limit), np.clip(turn, -limit, limit),
                                           half * dt, self.half_steps)

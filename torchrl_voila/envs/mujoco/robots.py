@@ -14,7 +14,7 @@ tracked for a fixed time) is kept and the body under it is swapped.
   command held for a decision is an open-loop control and :func:`mujoco.rollout` runs the
   decision in one call.
 * :class:`~torchrl_voila.envs.mujoco.quadruped.QuadrupedRobot` (``robot="quadruped"``):
-  dm-control's quadruped scaled to the footprint, walking a scripted trot with body-velocity
+  dm-control's quadruped scaled to the footprint, on a scripted walking gait with body-velocity
   feedback; its 16 joint positions and velocities are in the state.
 
 State keys (per simulation, no batch dims), shared by every robot:
@@ -60,6 +60,9 @@ class Robot(abc.ABC):
     num_joints: int = 0
     #: Physics step (s); a decision runs ``round(decision_time / timestep)`` of them.
     timestep: float
+    #: The oracle's default clearance beyond the footprint, as a fraction of the radius: room
+    #: for how far a decision lands off the command's ideal arc.
+    oracle_clearance: float = 0.5
 
     def __init__(self, radius: float, camera_height: float, sensor_height: float, camera_fovy: float = 90.0) -> None:
         if not radius > 0:

@@ -75,7 +75,7 @@ class TargetFinding(RobotProblem):
 
     Args:
         robot: ``"base"`` (velocity-tracking floating base) or ``"quadruped"`` (dm-control's
-            quadruped walking a scripted trot; its joints join the state).
+            quadruped on a scripted walking gait; its joints join the state).
         start_region: ``(x_low, x_high, y_low, y_high)`` of the uniform start position.
         initial_yaw_range: the start heading's uniform range (rad).
         range_noise: standard deviation of the lidar's range noise (m).
@@ -84,6 +84,7 @@ class TargetFinding(RobotProblem):
         reach_radius: how close to the target counts as reaching it (m).
         forward_speed, turn_rate, decision_time, actuation_noise: the commands.
         discount, max_episode_steps, num_threads: as usual.
+        robot_options: further arguments of the robot (e.g. the quadruped's ``gait``).
 
     Examples:
         >>> model = TargetFinding(seed=0)
@@ -105,6 +106,7 @@ class TargetFinding(RobotProblem):
         self,
         robot: str = "base",
         *,
+        robot_options: dict | None = None,
         start_region: Sequence[float] = START_REGION,
         initial_yaw_range: Sequence[float] = (-math.pi / 4, math.pi / 4),
         range_noise: float = 0.03,
@@ -144,7 +146,7 @@ class TargetFinding(RobotProblem):
         self.reach_radius = float(reach_radius)
         super().__init__(
             robot=robot,
-            robot_kwargs={"radius": 0.25, "camera_height": 0.4, "sensor_height": 0.25},
+            robot_kwargs={**{"radius": 0.25, "camera_height": 0.4, "sensor_height": 0.25}, **(robot_options or {})},
             commands=CommandSet(forward_speed, turn_rate, decision_time),
             actuation_noise=tuple(actuation_noise),
             discount=discount,
