@@ -360,6 +360,13 @@ class MARS(POMDPModel):
         return p[:, 0] + p[:, 1]
 
     # ------------------------------------------------------------------ heuristics
+    @property
+    def leaf_value_bound(self) -> str:
+        """``"upper"`` for ``"rock_then_exit"`` (approximately: it takes the rocks' states for
+        granted, though it plans only one rock per agent); ``"none"`` for VOPP's heuristic,
+        whose constants are neither."""
+        return "upper" if self.heuristic == "rock_then_exit" else "none"
+
     def _leaf_value(self, state, depth, generator):
         if self.heuristic == "rock_then_exit":
             return self._rock_then_exit_value(state)
