@@ -29,8 +29,9 @@ spot. A hip-yaw sweep moves a toe on a circle about its hip, i.e. diagonally at 
 angles: as much sideways as backwards. So that the forward stroke runs along the body's axis,
 the ``extend`` servo lengthens the leg (front legs at the stroke's start, back legs at its end)
 by ``reach_gain * a_forward`` times the sweep. Why: with the toes slipping sideways, the trot
-rolled the body +-15 degrees each step and 88 % of the robots fell over within 40 decisions of
-random commands; the walk with the reach term kept all 64 upright (docs/problems.md). Both
+rolled the body +-15 degrees each step and 81 % of 64 robots fell over within 30 decisions of
+random commands; the walk with the reach term kept all 64 upright
+(``benchmarks/mujoco_tracking.py --falls 30``, docs/problems.md). Both
 amplitudes start each decision from a feed-forward of the command and are corrected after
 every half period by integral feedback on the body velocity measured over that half period
 (forward speed and yaw rate in the body frame): ``a += gain * (commanded - measured)``; the
