@@ -202,6 +202,19 @@ def _bernoulli_positions(total: int, prob: float, generator: torch.Generator, de
     return positions[: int(torch.searchsorted(positions, total))]
 
 
+def _toggle_cells(state: TensorDict, toggles: torch.Tensor, changed: torch.Tensor) -> TensorDict:
+    """A copy of the flat ``state`` with the row words ``toggles`` (``int16[N, 13]``, zero for
+    the particles not in ``changed``) XORed into its maps and the distance fields of the
+    ``changed`` particles recomputed. New tensors: maps are shared by reference between states."""
+    occupancy = state["occupancy"] ^ toggles
+    goal_distance = state["goal_distance"].clone()
+    goal_distance[changed] = goal_distance_field(occupancy[changed])
+    out = state.copy()
+    out.set("occupancy", occupancy)
+    out.set("goal_distance", goal_distance)
+    return out
+
+
 def _log(x: float) -> float:
     return math.log(x) if x > 0 else -math.inf
 
@@ -584,14 +597,7 @@ class Navigation(POMDPModel):
         toggles.scatter_add_(1, rows, (new_occupied ^ occupied).to(torch.int16) << cols)
         changed = toggles.ne(0).any(-1).nonzero().squeeze(1)
         if changed.numel():
-            # Copies: the step passes the map by reference, shared with the old belief.
-            occupancy = occupancy.clone()
-            occupancy[changed] ^= toggles[changed]
-            goal_distance = next_state["goal_distance"].clone()
-            goal_distance[changed] = goal_distance_field(occupancy[changed])
-            next_state = next_state.copy()
-            next_state.set("occupancy", occupancy)
-            next_state.set("goal_distance", goal_distance)
+            next_state = _toggle_cells(next_state, toggles, changed)
         out = flat.copy()
         out.set("state", next_state)
         out.set("sensed", sensed | self._window_rows.index_select(0, next_position))
@@ -730,7 +736,7 @@ class Navigation(POMDPModel):
         batch = state.batch_size
         n = math.prod(batch)
         flat = state.reshape(n)
-        occupancy, known = flat["occupancy"], flat["known_obstacles"]
+        known = flat["known_obstacles"]
         trials = _bernoulli_positions(n * NUM_CELLS, self.rejuvenation_flip_prob, generator, self.device)
         particle, cell = trials // NUM_CELLS, trials % NUM_CELLS
         row, col = cell // SIZE, cell % SIZE
@@ -743,13 +749,8 @@ class Navigation(POMDPModel):
         word = particle * SIZE + row
         toggles = torch.zeros(n * SIZE, dtype=torch.int16, device=self.device)
         toggles.index_add_(0, word, (torch.ones_like(col) << col).to(torch.int16))
-        new_occupancy = occupancy ^ toggles.reshape(n, SIZE)
         changed = torch.unique_consecutive(particle)  # trials are sorted, so particles are too
-        goal_distance = flat["goal_distance"].clone()
-        goal_distance[changed] = goal_distance_field(new_occupancy[changed])
-        new_state = flat.copy()
-        new_state.set("occupancy", new_occupancy)
-        new_state.set("goal_distance", goal_distance)
+        new_state = _toggle_cells(flat, toggles.reshape(n, SIZE), changed)
         out = belief.copy()
         out.set("state", new_state.reshape(batch))
         return out
