@@ -1,4 +1,4 @@
-"""Real ``kill -9`` (SIGKILL) of ``voila collect`` and ``voila bench`` in the middle of a run.
+"""Real ``kill -9`` (SIGKILL) of ``voila collect``, ``voila bench`` and ``voila train`` in the middle of a run.
 
 The other crash tests raise exceptions inside the process; these kill a real child process
 with no chance to clean up, at a moment chosen by watching its output files, and then check
@@ -105,3 +105,49 @@ def test_kill_9_during_bench_keeps_finished_episodes_and_resume_plays_only_the_r
     after = {episode["seed"]: episode for episode in episodes(final)}
     # Kept, not replayed: a replayed episode would have new wall-clock times.
     assert all(after[episode["seed"]] == episode for episode in kept)
+
+
+
+def test_kill_9_during_train_keeps_whole_checkpoints_and_the_rerun_continues_from_them(tmp_path, one_thread):
+    from torchrl_voila.data import collect_transitions
+    from torchrl_voila.envs import LearnedPOMDPModel
+    from torchrl_voila.trainers import TrainingConfig, train_voila
+    from torchrl_voila.trainers.checkpoint import load_checkpoint
+
+    data, run = tmp_path / "ds", tmp_path / "run"
+    collect_transitions("floor_positioning", 128, data, envs_per_worker=8, progress=False, verbose=False)
+    # Tiny networks; a diffusion stage long enough to be killed in its middle, a checkpoint
+    # every 5 steps (so the kill may land while one is being written).
+    config = TrainingConfig(diffusion_steps=400, distill_steps=4, likelihood_steps=4, batch_size=8,
+                            likelihood_batch_size=8, hidden_dim=8, num_layers=1, num_ode_steps=2,
+                            distill_noise_draws=1, likelihood_ensemble=1, checkpoint_every=5, log_every=5)
+    flags = [f"--{name.replace('_', '-')}={getattr(config, name)}" for name in (
+        "diffusion_steps", "distill_steps", "likelihood_steps", "batch_size", "likelihood_batch_size", "hidden_dim",
+        "num_layers", "num_ode_steps", "distill_noise_draws", "likelihood_ensemble", "checkpoint_every", "log_every")]
+    args = ("train", "--data", str(data), "--out", str(run), *flags, "--threads", "1", "--logger", "none",
+            "--no-progress")
+    checkpoint = run / "checkpoints" / "diffusion.pt"
+    child = subprocess.Popen(_voila(*args), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=_env())
+    _kill_when(child, checkpoint.exists)
+
+    # Every file under its own name is whole: the checkpoint loads and its checksum verifies;
+    # a write cut short by the kill can only be one of atomic_write's hidden temp files.
+    killed = load_checkpoint(checkpoint, kind="stage")
+    assert killed["stage"] == "diffusion" and 5 <= killed["step"] < 400 and killed["step"] % 5 == 0
+    for path in run.rglob("*.json"):
+        json.loads(path.read_text())
+    leftovers = [p.name for p in run.rglob("*") if p.is_file() and p.suffix not in (".pt", ".json") and p.name != ".lock"]
+    assert all(name.startswith(".") and name.endswith(".tmp") for name in leftovers), leftovers
+    assert not (run / "learned_model.pt").exists()
+
+    # The rerun (here in this process, with the same config: the dead process's lock went with
+    # it) continues diffusion from the kept step instead of starting over, then trains the
+    # other stages and writes the model.
+    summary = train_voila(data, run, config=config, progress=False, verbose=False, logger="none")
+    assert summary["stages"]["diffusion"]["steps"] == 400
+    assert summary["stages"]["diffusion"]["session_steps"] == 400 - killed["step"]
+    assert summary["stages"]["distill"]["steps"] == summary["stages"]["likelihood"]["steps"] == 4
+    final = load_checkpoint(checkpoint, kind="stage")
+    assert final["history"][: len(killed["history"])] == killed["history"]  # the kept steps' log, continued
+    model = LearnedPOMDPModel.load(summary["learned_model"])
+    assert model.transition_generator.sample_dim == 2  # FloorPositioning's (x, y) step

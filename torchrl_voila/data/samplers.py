@@ -14,7 +14,7 @@ in it is task specific: neighbours are found in the standardised entry.
 """
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Callable
 
 import torch
 from tensordict.utils import NestedKey
@@ -42,6 +42,9 @@ class NeighbourhoodSampler(Sampler):
         cluster_size: entries per anchor (default ``8``).
         pool_size: candidates the neighbours are picked from (default ``4096``; capped at the
             storage's length, raised to the batch size): the larger, the closer the neighbours.
+        features: maps the pool's ``key`` entry to the float features neighbours are found in
+            (default: the entry itself, flattened), e.g. a :class:`~torchrl_voila.data.SpecCodec`'s
+            ``encode`` when the storage holds raw rows that training encodes per batch.
 
     Raises:
         ValueError: the storage holds fewer rows than a batch (distinct rows cannot fill it).
@@ -65,7 +68,8 @@ class NeighbourhoodSampler(Sampler):
 
     requires_shared_state = False
 
-    def __init__(self, key: NestedKey = "observation", *, cluster_size: int = 8, pool_size: int = 4096) -> None:
+    def __init__(self, key: NestedKey = "observation", *, cluster_size: int = 8, pool_size: int = 4096,
+                 features: Callable[[torch.Tensor], torch.Tensor] | None = None) -> None:
         if int(cluster_size) < 1:
             raise ValueError(f"NeighbourhoodSampler: cluster_size must be >= 1, got {cluster_size}")
         if int(pool_size) < 1:
@@ -73,6 +77,7 @@ class NeighbourhoodSampler(Sampler):
         self.key = key
         self.cluster_size = int(cluster_size)
         self.pool_size = int(pool_size)
+        self.features = features
 
     def sample(self, storage: Storage, batch_size: int) -> tuple[torch.Tensor, dict]:
         length = len(storage)
@@ -91,6 +96,8 @@ class NeighbourhoodSampler(Sampler):
         if size == 1:
             return pool[:batch_size], {}
         features = storage.get(pool).get(self.key)
+        if self.features is not None:
+            features = self.features(features)
         features = features.reshape(pool_size, -1).float()
         features = features / features.std(0).clamp_min(1e-6)
         distance = torch.cdist(features[:num_clusters], features)  # [clusters, pool]

@@ -1,8 +1,11 @@
 """One training stage of VOiLA: its losses, its minibatch buffer and its checkpointed loop.
 
-The loop samples minibatches from a :class:`~torchrl.data.TensorDictReplayBuffer`
-(``RandomSampler``, or for the likelihood a :class:`~torchrl_voila.data.NeighbourhoodSampler`,
-with the stage's own ``torch.Generator``), sums the stage's ``loss_*`` entries, steps Adam,
+The loop samples minibatches from a :class:`~torchrl.data.TensorDictReplayBuffer` over the
+data set's own storage, encoding each minibatch on its own (a
+:class:`~torchrl_voila.trainers.learning_set.LearningSet`: the data set is never encoded whole
+in memory), with ``RandomSampler``, or for the likelihood a
+:class:`~torchrl_voila.data.NeighbourhoodSampler`, and the stage's own ``torch.Generator``;
+it sums the stage's ``loss_*`` entries, steps Adam,
 logs metrics, and every ``checkpoint_every`` steps (and at the end) writes networks,
 optimizer, step, RNG states, the metric history and the stage's provenance atomically, so a
 resumed stage continues exactly where the uninterrupted one would be.
@@ -22,7 +25,6 @@ from typing import Callable
 
 import torch
 from tensordict import TensorDict
-from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
 from tqdm.auto import tqdm
 
 from torchrl_voila.data.samplers import NeighbourhoodSampler
@@ -33,6 +35,7 @@ from torchrl_voila.trainers.checkpoint import (
     save_checkpoint,
 )
 from torchrl_voila.trainers.config import IMAGE_STAGE, STAGE_NETWORKS, STAGES, TrainingConfig
+from torchrl_voila.trainers.learning_set import CHUNK_ROWS, LearningSet
 
 __all__ = ["TrainingDivergedError", "train_stage", "fit_normalization", "restore_networks", "likelihood_spread"]
 
@@ -41,15 +44,8 @@ class TrainingDivergedError(RuntimeError):
     """A training stage produced a non-finite loss or non-finite weights."""
 
 
-def _replay_buffer(data: TensorDict, batch_size: int, generator: torch.Generator, sampler=None) -> TensorDictReplayBuffer:
-    buffer = TensorDictReplayBuffer(
-        storage=LazyTensorStorage(data.batch_size[0], device=data.device),
-        sampler=RandomSampler() if sampler is None else sampler,
-        batch_size=batch_size,
-        generator=generator,
-    )
-    buffer.extend(data)
-    return buffer
+def _learning_set(data: LearningSet | TensorDict) -> LearningSet:
+    return data if isinstance(data, LearningSet) else LearningSet(data)
 
 
 def _generator(seed: int, device) -> torch.Generator:
@@ -100,18 +96,38 @@ def _stage_losses(stage: str, nets: dict, teachers: dict, config: TrainingConfig
     return out
 
 
-def _distillation_set(data: TensorDict, losses: dict, config: TrainingConfig, progress: bool) -> TensorDict:
-    """``distill_noise_draws`` copies of the data with fixed noise and the teacher's samples."""
+def _distillation_set(data: LearningSet, losses: dict, config: TrainingConfig, progress: bool) -> LearningSet:
+    """``distill_noise_draws`` passes over the data with fixed noise and the teacher's samples.
+
+    Only the row index, the noise and the teacher's sample are kept per draw; the row itself
+    is gathered and encoded when a minibatch samples it (and here, chunk by chunk, for the
+    teacher's ODE).
+    """
     draws = config.distill_noise_draws
-    repeated = data.select("state", "action", "next_state").repeat(draws)
-    teacher_rng = _generator(_stage_seed(config, "distill", 3), repeated.device)
+    rows = torch.arange(len(data)).repeat(draws)
+    columns = TensorDict({"row": rows}, batch_size=rows.shape)
+    teacher_rng = _generator(_stage_seed(config, "distill", 3), data.device)
     for loss in losses.values():
         saved, loss.rng = loss.rng, teacher_rng  # the teacher set has its own fixed noise stream
         try:
-            loss.precompute_teacher(repeated, progress=progress)
+            noise = loss._draw_noise(rows.shape)  # at once: the stream does not depend on the chunking
         finally:
             loss.rng = saved
-    return repeated
+        keys = loss.tensor_keys
+        teacher = torch.empty_like(noise)
+        starts = range(0, rows.numel(), CHUNK_ROWS)
+        for start in tqdm(starts, desc=f"teacher ODE samples ({keys.teacher_sample})", disable=not progress):
+            chunk = data[rows[start : start + CHUNK_ROWS]]
+            chunk.set(keys.noise, noise[start : start + CHUNK_ROWS])
+            teacher[start : start + CHUNK_ROWS] = loss.precompute_teacher(chunk, chunk_size=CHUNK_ROWS).get(
+                keys.teacher_sample)
+        columns.set(keys.noise, noise.cpu())
+        columns.set(keys.teacher_sample, teacher.cpu())
+
+    def encode(batch: TensorDict) -> TensorDict:
+        return data[batch["row"]].update(batch.exclude("row").to(data.device))
+
+    return LearningSet(columns, encode, device=data.device)
 
 
 def train_stage(
@@ -135,11 +151,13 @@ def train_stage(
     steps/s and last metrics. Raises :class:`TrainingDivergedError` on a non-finite loss.
     """
     device = torch.device(config.device)
+    data = _learning_set(data)
     total_steps = config.steps(stage)
     trained = {name: nets[name] for name in STAGE_NETWORKS[stage]}
     for net in trained.values():
         net.train()
-    sample_rng = _generator(_stage_seed(config, stage, 1), device)
+    # the sampler draws row indices of the (CPU) storage; encoded minibatches go to the device
+    sample_rng = _generator(_stage_seed(config, stage, 1), "cpu")
     loss_rng = _generator(_stage_seed(config, stage, 2), device)
     losses = _stage_losses(stage, nets, teachers, config, loss_rng)
     precompute_start = time.perf_counter()
@@ -153,10 +171,12 @@ def train_stage(
     split_batch = stage == "likelihood" and len(losses) > 1
     sampler = None  # RandomSampler
     if stage == "likelihood":  # its cluster_size=1 samples uniformly too
+        key, features = data.source("observation")  # neighbours in the encoded observation
         sampler = NeighbourhoodSampler(
-            "observation", cluster_size=config.likelihood_cluster_size, pool_size=config.likelihood_neighbour_pool
+            key, cluster_size=config.likelihood_cluster_size, pool_size=config.likelihood_neighbour_pool,
+            features=features,
         )
-    buffer = _replay_buffer(data, batch_size * (len(losses) if split_batch else 1), sample_rng, sampler)
+    buffer = data.replay_buffer(batch_size * (len(losses) if split_batch else 1), sample_rng, sampler)
     parameters = [p for net in trained.values() for p in net.parameters()]
     optimizer = torch.optim.Adam(parameters, lr=config.learning_rate)
     generators = {"sampler": sample_rng, "loss": loss_rng}
@@ -291,12 +311,12 @@ def _kept(saved_step: int) -> str:
 
 
 @torch.no_grad()
-def likelihood_spread(likelihood: torch.nn.Module, data: TensorDict, rows: int = 1024) -> float:
+def likelihood_spread(likelihood: torch.nn.Module, data: TensorDict | LearningSet, rows: int = 1024) -> float:
     """Standard deviation of ``l(s', a, o)`` over up to ``rows`` data tuples, matched and shuffled.
 
     Zero (to float precision) means the likelihood is constant: it weighs every particle alike.
     """
-    part = data[: min(rows, data.batch_size[0])]
+    part = data[: min(rows, len(data))]
     observation = torch.cat([part["observation"], part["observation"].roll(1, 0)])
     logits = likelihood(part["next_state"].repeat(2, 1), part["action"].repeat(2), observation)
     return float(logits.float().std()) if logits.numel() > 1 else 0.0
@@ -319,14 +339,18 @@ def restore_networks(nets: dict, checkpoint: dict, stage: str) -> None:
         nets[name].eval()
 
 
-def fit_normalization(nets: dict, data: TensorDict, stage: str) -> None:
+def fit_normalization(nets: dict, data: TensorDict | LearningSet, stage: str) -> None:
+    """Fit ``stage``'s networks' standardisation to the data (one streaming pass over chunks)."""
     if stage == IMAGE_STAGE:  # images are scaled to [0, 1]; nothing to fit
         return
-    if stage == "diffusion":
-        nets["transition_denoiser"].fit_normalization(data["transition_target"], data["state"])
-        nets["observation_denoiser"].fit_normalization(data["observation"], data["next_state"])
-    elif stage == "distill":  # the student works in its teacher's standardised space
+    if stage == "distill":  # the student works in its teacher's standardised space
         nets["transition_generator"].copy_normalization(nets["transition_denoiser"])
         nets["observation_generator"].copy_normalization(nets["observation_denoiser"])
+        return
+    if stage == "diffusion":
+        stats = _learning_set(data).moments(["transition_target", "state", "observation", "next_state"])
+        nets["transition_denoiser"].fit_normalization(stats["transition_target"], stats["state"])
+        nets["observation_denoiser"].fit_normalization(stats["observation"], stats["next_state"])
     else:
-        nets["likelihood"].fit_normalization(data["next_state"], data["observation"])
+        stats = _learning_set(data).moments(["next_state", "observation"])
+        nets["likelihood"].fit_normalization(stats["next_state"], stats["observation"])

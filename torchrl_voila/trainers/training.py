@@ -16,8 +16,11 @@ latent); the data's observations are then encoded once by its frozen encoder, th
 three stages learn in that latent, their checkpoints record the encoder's checksum as an
 upstream, and the learned model saves the encoder with its networks.
 
-Minibatches come from a :class:`~torchrl.data.TensorDictReplayBuffer` (``RandomSampler``,
-its own ``torch.Generator``). Every ``checkpoint_every`` steps, and at a stage's end, the
+Minibatches come from a :class:`~torchrl.data.TensorDictReplayBuffer` over the data set's
+own storage (``RandomSampler``, its own ``torch.Generator``), each gathered from the read-only
+mappings and encoded on its own (:mod:`~torchrl_voila.trainers.learning_set`): the data set is
+never encoded, nor copied, whole into memory, and the standardisation statistics come from one
+streaming pass. Every ``checkpoint_every`` steps, and at a stage's end, the
 stage's networks, optimizer, step and RNG states are written atomically to
 ``RUN/checkpoints/<stage>.pt``; a later call resumes from there and reproduces an
 uninterrupted run bit for bit. Metrics go to any TorchRL :class:`~torchrl.record.loggers.Logger`
@@ -53,7 +56,7 @@ from typing import Any, Callable
 import torch
 from tensordict import TensorDict
 
-from torchrl_voila.data.codec import SpecCodec, flatten_transitions, state_codecs
+from torchrl_voila.data.codec import SpecCodec, state_codecs
 from torchrl_voila.data.collection import load_transitions, read_manifest
 from torchrl_voila.envs.learned import LearnedPOMDPModel, latent_observation_spec
 from torchrl_voila.envs.registry import make_model
@@ -72,6 +75,7 @@ from torchrl_voila.trainers.config import (
     stages_for,
 )
 from torchrl_voila.trainers.curves import plot_training_curves
+from torchrl_voila.trainers.learning_set import transition_tuples
 from torchrl_voila.trainers.stages import TrainingDivergedError, fit_normalization, restore_networks, train_stage
 
 __all__ = ["STAGES", "STAGE_NETWORKS", "ProvenanceError", "TrainingConfig", "TrainingDivergedError", "build_networks",
@@ -398,15 +402,13 @@ def _run_stages(data_dir, run, manifest, task_model, stage, config, resume, prog
     observation_codec = SpecCodec(latent_observation_spec(encoder) if encoder is not None
                                   else task_model.observation_spec)
     state_codec = codecs.input
-    # the learning tuples: four float columns derived from the raw rows (the raw data set stays on disk)
+    # The learning tuples, gathered and encoded per minibatch from the raw rows (the data set's
+    # read-only mappings, and for images the latents): no encoded copy of the data set is made.
     rows = TensorDict({"state": raw["state"], "action": raw["action"],
                        "next": {"state": raw["next", "state"], "observation": observations}}, batch_size=raw.batch_size)
-    data = flatten_transitions(rows, state_codec, observation_codec, target_codec=codecs.target).to(device)
-    del rows, raw, observations
-    # What f_T's diffusion model samples: the step s' - s of the dynamic leaves, or s' itself.
-    target, now = data.pop("next_target"), data.pop("state_target")
-    data["transition_target"] = target - now if config.transition_residual else target
-    del target, now
+    data = transition_tuples(rows, state_codec, observation_codec, codecs.target,
+                             residual=config.transition_residual, device=device)
+    del raw, observations
     built = build_networks(state_codec.dim, observation_codec.dim, task_model.num_actions, config,
                            transition_dim=codecs.target.dim)
     nets.update({name: net for name, (net, _) in built.items()})
