@@ -56,3 +56,17 @@ def test_oracle_backs_off_a_wall_it_has_drifted_close_to():
     assert not model.reward_and_termination(state, torch.zeros(2, dtype=torch.long), state)[1].any()  # no collision yet
     actions = OraclePolicy(model).act(state)
     assert set(actions.tolist()) <= {TURN_LEFT, TURN_RIGHT}, actions
+
+
+def test_the_quadrupeds_wider_clearance_still_leaves_a_way_to_every_target():
+    # The quadruped's default clearance is its whole radius, but TargetFinding caps it: at the
+    # whole radius the inflated boxes close the way behind them from most starts.
+    model = make("target_finding", robot="quadruped", expose_state=True, seed=0, num_threads=0).model
+    policy = OraclePolicy(model)
+    assert policy.clearance == model.oracle_max_clearance < model.robot.radius
+    state = model.initial_belief(8, generator=torch.Generator().manual_seed(0))["state"]
+    rectangles, goals = model.scene_rectangles(state), model.goal_circles(state)[:, 0]
+    xy, _ = model.robot_xy_yaw(state)
+    for row in range(8):
+        field, _ = policy._scene_field(rectangles[row], goals[row])
+        assert torch.isfinite(policy._lookup(field, xy[row:row + 1], float("inf"))).all()

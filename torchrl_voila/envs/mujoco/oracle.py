@@ -79,8 +79,9 @@ class OraclePolicy(TensorDictModuleBase):
         cell: grid cell size (m).
         clearance: extra inflation beyond the footprint radius (m); default the robot's
             ``oracle_clearance`` times the radius (half of it for the base: room for actuation
-            noise, and still a way behind TargetFinding's boxes; all of it for the quadruped,
-            whose decisions land farther off the commands' arcs).
+            noise; all of it for the quadruped, whose decisions land farther off the commands'
+            arcs), at most the problem's ``oracle_max_clearance`` (TargetFinding: 0.125 m, a
+            way behind its boxes).
         horizon: commands looked ahead.
 
     The env must expose the state (``make(..., expose_state=True)``).
@@ -101,7 +102,9 @@ class OraclePolicy(TensorDictModuleBase):
         x_lo, x_hi, y_lo, y_hi = model.world_bounds
         self.model = model
         self.cell = float(cell if cell is not None else max(x_hi - x_lo, y_hi - y_lo) / 100)
-        self.clearance = float(model.robot.oracle_clearance * model.robot.radius if clearance is None else clearance)
+        if clearance is None:
+            clearance = min(model.robot.oracle_clearance * model.robot.radius, getattr(model, "oracle_max_clearance", math.inf))
+        self.clearance = float(clearance)
         self.horizon = int(horizon)
         self.shape = (math.ceil((y_hi - y_lo) / self.cell), math.ceil((x_hi - x_lo) / self.cell))
         ys = y_lo + self.cell * (torch.arange(self.shape[0]) + 0.5)

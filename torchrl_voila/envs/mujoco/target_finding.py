@@ -99,6 +99,9 @@ class TargetFinding(RobotProblem):
     world_bounds = (0.0, ROOM[0], 0.0, ROOM[1])
     #: The last rectangles of :meth:`scene_rectangles` that differ between states (the boxes).
     num_movable_rectangles = 2
+    #: The oracle's widest default clearance (m): at 0.25 the inflated boxes and walls close the
+    #: grid's way to the target from 6 of 8 starts.
+    oracle_max_clearance = 0.125
     #: Random-policy data start anywhere free in the room, facing anywhere.
     exploration_kwargs = {"start_region": (0.3, 4.6, 0.3, 3.3), "initial_yaw_range": (-math.pi, math.pi)}
 
