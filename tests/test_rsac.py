@@ -256,7 +256,7 @@ def test_tiger_optimum_of_the_test_below():
     assert _tiger_optimum(make_model("tiger", max_episode_steps=1)) == -1.0  # one step: listen beats a door
 
 
-@pytest.mark.slow
+@pytest.mark.long  # about 2-3 minutes on an idle core: outside the default run
 def test_recurrent_sac_learns_tiger_to_within_fifteen_percent_of_the_optimum(tmp_path):
     """12,800 transitions (3,200 updates) reach 88 % of the optimum (16.93 of 19.25; docs/results.md).
 
