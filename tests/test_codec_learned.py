@@ -92,6 +92,17 @@ def test_state_codecs_follow_the_problems_declarations(model, static, derived, d
         assert torch.equal(back[key], state[key]), key
 
 
+@pytest.mark.parametrize("name, static", [("legged_navigation", ("wall_config",)),
+                                          ("target_finding", ("box_positions", "target_position"))])
+def test_robot_problems_declare_their_task_leaves_static(name, static):
+    from torchrl_voila.envs import make_model
+
+    model = make_model(name, seed=0)
+    codecs = state_codecs(model)
+    assert set(codecs.static_keys) == set(static)
+    assert not set(static) & set(codecs.target.keys)  # a learned f_T never predicts them
+
+
 def test_bad_leaf_declarations_are_named():
     class Misdeclared(Tiger):
         state_leaf_roles = {"tiger": "frozen"}

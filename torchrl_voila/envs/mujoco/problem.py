@@ -102,6 +102,12 @@ class RobotProblem(POMDPModel):
         """State leaves of the task beside the robot's."""
         return {}
 
+    @property
+    def state_leaf_roles(self) -> dict:
+        """The task's leaves (a wall configuration, box and target positions) never change
+        within an episode: a learned transition copies them instead of predicting them."""
+        return {key: "static" for key in self._task_state_specs()}
+
     def _mocap_positions(self, state: TensorDict) -> np.ndarray | None:
         """``float64[N, nmocap, 3]`` positions of the mocap bodies in each state (None: no mocap)."""
         return None
