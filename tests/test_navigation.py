@@ -531,6 +531,20 @@ def test_filter_proposal_is_checked():
         Navigation(filter_proposal="optimal")
 
 
+def test_posterior_proposal_without_any_noise_or_unknown_obstacle():
+    # q = eps = 0: a free bit is certain and an obstacle bit impossible (no division by zero).
+    model = Navigation(num_known_obstacles=0, unknown_obstacle_prob=0.0, observation_noise=0.0,
+                       rejuvenation_flip_prob=0.0, seed=0)
+    belief = _belief_at(model, (3, 6), 100)
+    free = torch.zeros(1, 8, dtype=torch.bool)
+    after, ess = ParticleFilter(model).update(belief, torch.tensor([STAY]), free)
+    assert float(ess) == pytest.approx(100) and _occupied_fraction(after, 2, 6) == 0.0
+    obstacle = free.clone()
+    obstacle[0, N] = True
+    with pytest.warns(RuntimeWarning, match="depletion"):
+        ParticleFilter(model).update(belief, torch.tensor([STAY]), obstacle)
+
+
 def test_seeded_random_planner_rollout():
     def run():
         env = make("navigation", batch_size=[2], seed=0)

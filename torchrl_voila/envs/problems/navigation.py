@@ -585,7 +585,9 @@ class Navigation(POMDPModel):
         q, eps = self.unknown_obstacle_prob, self.observation_noise
         evidence = (q * (1.0 - eps), (1.0 - q) * eps)  # p(bit = 1, occupied), p(bit = 1, free)
         marginal_1, marginal_0 = sum(evidence), 1.0 - sum(evidence)
-        p_occupied = torch.where(bits, evidence[0] / marginal_1, q * eps / marginal_0 if marginal_0 > 0 else 0.0)
+        # (A bit of zero marginal probability, e.g. 1 with q = eps = 0, weighs its particle 0.)
+        p_occupied = torch.where(bits, evidence[0] / marginal_1 if marginal_1 > 0 else 0.0,
+                                 q * eps / marginal_0 if marginal_0 > 0 else 0.0)
         drawn = torch.rand(n, 8, generator=generator, device=self.device) < p_occupied
         new_occupied = torch.where(redraw, drawn, occupied)
         log_bit = torch.where(new_occupied == bits, _log(1.0 - eps), _log(eps))
