@@ -286,6 +286,7 @@ def simulate(
     nodes = torch.arange(num_roots, device=device)  # roots are nodes 0..B-1
     group = sim_root  # simulation i stands on nodes[group[i]]
     state = root_state
+    state_value = None  # leaf values of `state`, where the bound already computed them
     ones = torch.ones(sim_root.numel(), dtype=real, device=device)
     record.touched.append(nodes)
     level = 0
@@ -424,6 +425,11 @@ def simulate(
             keep_rows = go_on if alive is None else (alive if go_on is None else alive.index_select(0, go_on))
             sim_root = sim_root.index_select(0, keep_rows)
         state = next_state if rows is None else take_rows(next_state, rows)
+        # The survivors' leaf values, already computed on arrival for the bound: reused if the
+        # search ends here (not under widening, whose survivors go on from resampled states).
+        state_value = None
+        if arrived_value is not None and source is None:
+            state_value = arrived_value if go_on is None else arrived_value.index_select(0, go_on)
         nodes, group = child, inverse
     record.depth_reached = level
     if deadline is not None and level == 1:  # the search stopped after its first level
@@ -431,5 +437,5 @@ def simulate(
             synchronize()
         record.first_level_seconds = time.perf_counter() - started
     if group.numel():  # the frontier (depth limit or deadline): leaf values, eq. (4)'s tail
-        _add_leaf_values(tree, model, nodes.index_select(0, group), state, level, generator)
+        _add_leaf_values(tree, model, nodes.index_select(0, group), state, level, generator, value=state_value)
     return record
