@@ -13,7 +13,7 @@ from torchrl_voila.envs import make, make_model
 from torchrl_voila.io import CheckpointError
 from torchrl_voila.rl import RSACConfig, RSACPlanner, make_networks
 from torchrl_voila.rl.env import make_training_env
-from torchrl_voila.rl.loss import make_loss, slice_loss
+from torchrl_voila.rl.loss import TRAINED_KEY, make_loss, slice_loss, trained_steps
 from torchrl_voila.rl.networks import ACTOR_STATE_KEYS
 from torchrl_voila.trainers.evaluation import evaluate
 from torchrl_voila.trainers.rsac import RunMismatchError, train_rsac
@@ -30,8 +30,8 @@ def _filled_buffer(config, frames=40):
     model = make_model("tiger", **TIGER10)
     nets = make_networks(model.observation_spec, model.action_spec, config)
     env = make_training_env("tiger", nets, config, problem_kwargs=TIGER10, seed=0)
-    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(1000), batch_size=config.batch_size,
-                                    sampler=SliceSampler(slice_len=config.slice_len, strict_length=False,
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(1000), batch_size=config.sampled_batch_size,
+                                    sampler=SliceSampler(slice_len=config.sampled_slice_len, strict_length=False,
                                                          end_keys=[("next", "done"), ("next", "truncated")]))
     collector = Collector(env, nets.actor, frames_per_batch=20, total_frames=frames, reset_at_each_iter=True,
                           set_truncated=True)
@@ -85,6 +85,65 @@ def test_td_target_continues_the_history_of_the_current_step_pass():
     torch.testing.assert_close(next_value[:-1][inner], soft_value[1:][inner], rtol=1e-4, atol=1e-4)
     assert inner.sum() >= 16
     torch.testing.assert_close(rows.reshape(-1), target, rtol=1e-5, atol=1e-5)
+
+
+def test_burn_in_steps_shape_the_memory_but_not_the_losses():
+    """Mid-episode slices: the first burn_in steps feed the LSTMs, their losses are masked out."""
+    torch.manual_seed(0)
+    config = RSACConfig(**{**TINY.__dict__, "slice_len": 4, "burn_in": 3, "batch_size": 16})
+    model, nets, buffer = _filled_buffer(config, frames=80)
+    loss, _ = make_loss(nets, model.num_actions, model.discount, config)
+    batch = buffer.sample()
+    assert batch.numel() == 4 * 7  # 4 slices of 3 + 4 steps
+    rows = batch.reshape(4, 7)
+    assert rows["is_init"][:, 0].all() and not rows["is_init"][:, 1:].any()
+    fresh = rows["last_action"][:, 0] == -1  # slices that start an episode
+    assert fresh.any() and not fresh.all()
+    mask = trained_steps(batch, config.burn_in).reshape(4, 7)
+    assert mask[fresh].all()  # the true history: every step trained
+    assert not mask[~fresh][:, :3].any() and mask[~fresh][:, 3:].all()
+
+    def losses(td, burn_in=config.burn_in):
+        with torch.no_grad():
+            out = slice_loss(loss, td.clone(), config.sampled_slice_len, burn_in=burn_in)
+        return torch.stack([out["loss_qvalue"], out["loss_actor"], out["loss_alpha"]])
+
+    base = losses(batch)
+    burn = ~trained_steps(batch, config.burn_in).squeeze(-1)
+    shifted = batch.clone()
+    shifted["next", "reward"][burn] += 5.0  # a burn-in step's own target: not trained on
+    torch.testing.assert_close(losses(shifted), base, rtol=0, atol=0)
+    assert not torch.equal(losses(shifted, burn_in=0), losses(batch, burn_in=0))  # without burn-in it is
+    seen = batch.clone()
+    seen["observation"][burn] = 1 - seen["observation"][burn]  # what a burn-in step saw: remembered
+    assert not torch.allclose(losses(seen)[:2], base[:2])
+    with pytest.raises(ValueError, match="loss_mask_key"):
+        plain, _ = make_loss(nets, model.num_actions, model.discount, config)
+        plain.loss_mask_key = None
+        slice_loss(plain, batch, burn_in=3)
+
+
+def test_burn_in_gives_a_mid_episode_slice_the_memory_a_zero_start_lacks():
+    """A critic unrolled over 8 burn-in steps is 10x closer to its full-history values than one started at zero."""
+    config = RSACConfig(hidden_dim=16, mlp_cells=16, num_envs=1)
+    kwargs = {"max_episode_steps": 40}
+    model = make_model("tiger", **kwargs)
+    nets = make_networks(model.observation_spec, model.action_spec, config)
+    episode = make_training_env("tiger", nets, config, problem_kwargs=kwargs, seed=0).rollout(
+        40, nets.actor, break_when_any_done=False)[0]
+    assert not episode["is_init"][1:].any()  # one 40-step episode
+
+    def values(steps):  # the critic over a slice starting at steps[0] (stored critic state: zeros)
+        steps = steps.clone()
+        steps["is_init"][0] = True
+        with set_recurrent_mode(True), torch.no_grad():
+            return nets.qvalue(steps.unsqueeze(0))["action_value"][0]
+
+    start, burn_in = 20, 8
+    full = values(episode)[start:]
+    burned = values(episode[start - burn_in:])[burn_in:]
+    zero = values(episode[start:])
+    assert (burned - full).abs().mean() < 0.1 * (zero - full).abs().mean()
 
 
 def test_recurrent_mode_restarts_at_is_init_from_the_stored_state():

@@ -17,7 +17,7 @@ __all__ = ["configure", "run", "config_from_args"]
 
 #: RSACConfig fields with a flag of their own (``--hidden-dim``, ...), and their types.
 _FIELDS = (("hidden_dim", int), ("mlp_cells", int), ("num_envs", int), ("frames_per_batch", int), ("slice_len", int),
-           ("batch_size", int), ("buffer_size", int), ("learning_rate", float), ("updates_per_frame", float),
+           ("burn_in", int), ("batch_size", int), ("buffer_size", int), ("learning_rate", float), ("updates_per_frame", float),
            ("learning_starts", int), ("tau", float), ("target_entropy_weight", float), ("alpha_init", float),
            ("reward_scale", float), ("eval_every", int), ("eval_episodes", int), ("seed", int))
 

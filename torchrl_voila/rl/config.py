@@ -14,7 +14,7 @@ __all__ = ["RSACConfig", "ARCHITECTURE_FIELDS"]
 #: Fields a run folder's networks and data depend on: resuming under other values is refused.
 #: ``frames``, evaluation and checkpoint spacing may change between calls.
 ARCHITECTURE_FIELDS = (
-    "hidden_dim", "mlp_cells", "num_envs", "frames_per_batch", "slice_len", "batch_size", "buffer_size",
+    "hidden_dim", "mlp_cells", "num_envs", "frames_per_batch", "slice_len", "burn_in", "batch_size", "buffer_size",
     "learning_rate", "updates_per_frame", "learning_starts", "tau", "target_entropy_weight", "alpha_init",
     "reward_scale", "loss_function", "grad_clip", "seed",
 )
@@ -32,8 +32,16 @@ class RSACConfig:
             ``None``: ``num_envs`` full episodes. Every batch starts with a reset (so a
             checkpoint between batches holds all the state there is), which truncates
             episodes longer than ``frames_per_batch / num_envs``.
-        slice_len: steps per sampled slice (``SliceSampler``); shorter episodes give shorter slices.
-        batch_size: transitions per gradient step (a multiple of ``slice_len``).
+        slice_len: trained steps per sampled slice (``SliceSampler``); shorter episodes give
+            shorter slices.
+        burn_in: steps sampled before each slice's ``slice_len`` (R2D2's burn-in, Kapturowski
+            et al. 2019): every LSTM unrolls over them, but their losses are masked out, so a
+            slice that starts inside an episode reaches its trained steps with a memory of the
+            recent past instead of the zeros (critics) or stale stored state (actor) it would
+            start from. A slice that starts at an episode start has the true history already:
+            all of its steps are trained. ``0``: none.
+        batch_size: trained transitions per gradient step (a multiple of ``slice_len``): each
+            step samples ``batch_size // slice_len`` slices of ``slice_len + burn_in`` steps.
         buffer_size: replay buffer capacity in transitions.
         learning_rate: Adam's step size for the actor, the critics and the temperature.
         updates_per_frame: gradient steps per collected transition.
@@ -64,6 +72,7 @@ class RSACConfig:
     num_envs: int = 8
     frames_per_batch: int | None = None
     slice_len: int = 16
+    burn_in: int = 0
     batch_size: int = 256
     buffer_size: int = 100_000
     learning_rate: float = 1e-3
@@ -94,6 +103,8 @@ class RSACConfig:
                              f"got {self.frames_per_batch!r}")
         if self.batch_size % self.slice_len:
             raise ValueError(f"batch_size must be a multiple of slice_len={self.slice_len}, got {self.batch_size}")
+        if not isinstance(self.burn_in, int) or isinstance(self.burn_in, bool) or self.burn_in < 0:
+            raise ValueError(f"burn_in must be an int >= 0, got {self.burn_in!r}")
         if not isinstance(self.learning_starts, int) or self.learning_starts < 0:
             raise ValueError(f"learning_starts must be an int >= 0, got {self.learning_starts!r}")
         for name, low, high in (("learning_rate", 0.0, math.inf), ("updates_per_frame", 0.0, math.inf),
@@ -111,6 +122,21 @@ class RSACConfig:
     def batch_frames(self, max_episode_steps: int) -> int:
         """Transitions per collector batch: ``frames_per_batch``, or ``num_envs`` whole episodes."""
         return self.frames_per_batch if self.frames_per_batch is not None else self.num_envs * int(max_episode_steps)
+
+    @property
+    def sampled_slice_len(self) -> int:
+        """Steps of each sampled slice: the burn-in and the trained steps."""
+        return self.slice_len + self.burn_in
+
+    @property
+    def sampled_batch_size(self) -> int:
+        """Transitions per sampled batch: ``batch_size // slice_len`` slices of :attr:`sampled_slice_len`.
+
+        Examples:
+            >>> RSACConfig(slice_len=16, burn_in=8, batch_size=256).sampled_batch_size
+            384
+        """
+        return self.batch_size // self.slice_len * self.sampled_slice_len
 
     def architecture(self) -> dict:
         """The :data:`ARCHITECTURE_FIELDS` and their values."""

@@ -13,6 +13,14 @@ a history the critic is never trained on. :class:`RecurrentDiscreteSACLoss` inst
 the actor and the target critics once over each slice extended by its last next step
 (``[x_0 .. x_{n-1}, x'_{n-1}]``): the next-step values of step ``t`` are their outputs at
 ``t + 1``, from the same history the current-step pass sees.
+
+Burn-in (``RSACConfig.burn_in``, R2D2's): a slice that starts inside an episode is sampled
+with ``burn_in`` extra steps in front; every network unrolls over them, and
+:func:`trained_steps` marks which steps the losses count (TorchRL's loss masks,
+``LossModule.loss_mask_key``). TorchRL's ``BurnInTransform`` is not used: it burns in each
+module with the module's own parameters and hands one state on, while ``DiscreteSACLoss``
+runs one critic module under four parameter sets (two critics, two targets), each of which
+needs its own memory; here each computes it, from the same steps.
 """
 from __future__ import annotations
 
@@ -22,9 +30,43 @@ from torchrl.modules import LSTMModule, set_recurrent_mode
 from torchrl.objectives import DiscreteSACLoss, SoftUpdate
 
 from torchrl_voila.rl.config import RSACConfig
-from torchrl_voila.rl.networks import RecurrentSACNetworks
+from torchrl_voila.rl.networks import LAST_ACTION_KEY, NO_ACTION, RecurrentSACNetworks
 
-__all__ = ["RecurrentDiscreteSACLoss", "extend_slices", "make_loss", "slice_loss"]
+__all__ = ["RecurrentDiscreteSACLoss", "TRAINED_KEY", "extend_slices", "make_loss", "slice_loss", "trained_steps"]
+
+#: The loss-mask entry :func:`slice_loss` writes when there is a burn-in (``loss.loss_mask_key``).
+TRAINED_KEY = "rsac_trained"
+
+
+def trained_steps(batch: TensorDictBase, burn_in: int) -> torch.Tensor:
+    """Which steps of a batch of slices the losses count: all but a burn-in of slices that start mid-episode.
+
+    A slice whose first step starts an episode (its previous action is ``NO_ACTION``) sees its
+    whole history, so every step counts; in any other slice the first ``burn_in`` steps only
+    warm the LSTMs up.
+
+    Args:
+        batch: slices, each starting where ``"is_init"`` is set (``SliceSampler``); flat
+            ``[n]`` or ``[slices, steps]``.
+        burn_in: steps at the start of a mid-episode slice that are not trained on.
+
+    Returns:
+        A bool tensor of ``batch``'s shape plus a trailing 1 (like ``"is_init"``).
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> batch = TensorDict({"is_init": torch.tensor([1, 0, 0, 1, 0, 0, 0]).bool().unsqueeze(-1),
+        ...                     "last_action": torch.tensor([-1, 0, 2, 0, 1, 1, 2])}, [7])
+        >>> trained_steps(batch, burn_in=2).squeeze(-1).long().tolist()  # episode start; mid-episode
+        [1, 1, 1, 0, 0, 1, 1]
+    """
+    starts = batch.get("is_init").reshape(-1)
+    if starts.numel() == 0 or not bool(starts[0]):
+        raise ValueError("trained_steps needs slices whose first step is marked is_init, as SliceSampler marks them")
+    index = torch.arange(starts.numel(), device=starts.device)
+    start_of = torch.where(starts, index, torch.zeros_like(index)).cummax(0).values  # each step's slice start
+    fresh = batch.get(LAST_ACTION_KEY).reshape(-1)[start_of] == NO_ACTION
+    return (fresh | (index - start_of >= burn_in)).reshape(*batch.batch_size, 1)
 
 
 def extend_slices(batch: TensorDictBase, keys, memory_keys) -> tuple[TensorDictBase, torch.Tensor]:
@@ -121,16 +163,26 @@ def make_loss(networks: RecurrentSACNetworks, num_actions: int, discount: float,
         target_entropy_weight=config.target_entropy_weight, deactivate_vmap=True,
     )
     loss.make_value_estimator(gamma=discount)
+    loss.loss_mask_key = TRAINED_KEY  # written by slice_loss when there is a burn-in; nothing else masks
     updater = SoftUpdate(loss, eps=1.0 - config.tau)
     return loss.to(config.device), updater
 
 
-def slice_loss(loss: DiscreteSACLoss, batch: TensorDictBase, slice_len: int | None = None) -> TensorDictBase:
+def slice_loss(loss: DiscreteSACLoss, batch: TensorDictBase, slice_len: int | None = None,
+               burn_in: int = 0) -> TensorDictBase:
     """The SAC losses of a flat batch of slices (``SliceSampler``'s), LSTMs in recurrent mode.
 
-    When every slice is ``slice_len`` steps long, the batch is unrolled as ``[slices, slice_len]``
-    (one ``nn.LSTM`` call per pass instead of splitting and padding a flat sequence).
+    When every slice is ``slice_len`` steps long (burn-in included), the batch is unrolled as
+    ``[slices, slice_len]`` (one ``nn.LSTM`` call per pass instead of splitting and padding a
+    flat sequence). With ``burn_in > 0`` the losses average over :func:`trained_steps` only
+    (the loss must come from :func:`make_loss`, which reads that mask).
     """
+    if burn_in:
+        if loss.loss_mask_key != TRAINED_KEY:
+            raise ValueError(f"slice_loss(burn_in={burn_in}) needs a loss that reads the mask {TRAINED_KEY!r} "
+                             "(make_loss sets loss.loss_mask_key)")
+        batch = batch.clone(False)
+        batch.set(TRAINED_KEY, trained_steps(batch, burn_in))
     if slice_len is not None and batch.numel() % slice_len == 0:
         starts = batch.get("is_init").reshape(-1, slice_len)
         if bool(starts[:, 0].all()) and not bool(starts[:, 1:].any()):

@@ -6,8 +6,8 @@ One iteration, repeated until ``frames`` transitions are collected:
    (sampling), starting every batch with a reset, and the batch goes into a
    :class:`~torchrl.data.TensorDictReplayBuffer` of trajectories;
 2. ``updates_per_frame`` gradient steps per new transition: a
-   :class:`~torchrl.data.SliceSampler` batch of slices, :class:`~torchrl.objectives.DiscreteSACLoss`
-   in recurrent mode (:func:`torchrl_voila.rl.loss.slice_loss`), one Adam step, a ``SoftUpdate``;
+   :class:`~torchrl.data.SliceSampler` batch of slices (``burn_in + slice_len`` steps each),
+   :class:`~torchrl.objectives.DiscreteSACLoss` in recurrent mode (:func:`torchrl_voila.rl.loss.slice_loss`), one Adam step, a ``SoftUpdate``;
 3. every ``eval_every`` transitions (and at the end): a batched evaluation
    (:func:`torchrl_voila.rl.evaluation.evaluate_actor`), metrics to a TorchRL logger, and a
    sealed checkpoint of everything the next iteration depends on (networks, targets,
@@ -192,8 +192,8 @@ def _run(problem, run, frames, problem_kwargs, problem_record, model, config, st
     buffer_rng.manual_seed(config.seed + 1)
     buffer = TensorDictReplayBuffer(
         storage=LazyTensorStorage(config.buffer_size, device=device),
-        sampler=SliceSampler(slice_len=config.slice_len, end_keys=_END_KEYS, strict_length=False),
-        batch_size=config.batch_size, generator=buffer_rng,
+        sampler=SliceSampler(slice_len=config.sampled_slice_len, end_keys=_END_KEYS, strict_length=False),
+        batch_size=config.sampled_batch_size, generator=buffer_rng,
     )
     env = make_training_env(problem, nets, config, problem_kwargs=problem_kwargs, seed=config.seed)
     batch_frames = config.batch_frames(model.max_episode_steps)
@@ -275,7 +275,7 @@ def _update(loss, optimizer, target_updater, buffer, config, metrics) -> dict:
         # slices of episodes shorter than slice_len make a shorter batch: expected, not news every step
         warnings.filterwarnings("ignore", message="SliceSampler returned a short flat batch")
         batch = buffer.sample()
-    out = slice_loss(loss, batch, config.slice_len)
+    out = slice_loss(loss, batch, config.sampled_slice_len, burn_in=config.burn_in)
     total = out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]
     if not torch.isfinite(total):
         raise FloatingPointError(f"recurrent SAC: a non-finite loss ({ {k: float(v) for k, v in out.items()} }); "
