@@ -43,6 +43,8 @@ def parse(argv=None) -> argparse.Namespace:
                         metavar=("LABEL", "FRAMES", "SUCCESS", "SECONDS"),
                         help="another method's point: label, training transitions, success in [0, 1], seconds")
     parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--encoder", default=None, metavar="RUN_OR_FILE",
+                        help="image problems: VOiLA's frozen image encoder (voila train-rl --encoder)")
     for field, kind in _FIELDS:
         parser.add_argument("--" + field.replace("_", "-"), type=kind, default=None)
     return parser.parse_args(argv)
@@ -97,9 +99,10 @@ def main(argv=None) -> int:
     out = Path(args.out)
     run = out / "run"
     report = {"problem": args.problem, "problem_kwargs": problem_kwargs, "config": dataclasses.asdict(config),
-              "episodes": args.episodes, "references": args.reference, "milestones": []}
+              "episodes": args.episodes, "references": args.reference, "encoder": args.encoder, "milestones": []}
     for frames in sorted(args.frames):
-        summary = train_rsac(args.problem, run, frames=frames, problem_kwargs=problem_kwargs, config=config)
+        summary = train_rsac(args.problem, run, frames=frames, problem_kwargs=problem_kwargs, config=config,
+                             encoder=args.encoder)
         results = evaluate(args.problem, "rsac", problem_kwargs=problem_kwargs, planner_kwargs={"run": str(run)},
                            episodes=args.episodes, desc=f"rsac @ {summary['frames']} frames")
         row = {"frames": summary["frames"], "updates": summary["updates"], "wall_time_s": summary["wall_time_s"],

@@ -7,6 +7,11 @@ rsac.run=RUN``::
 
     voila train-rl --problem floor_positioning --frames 250000 --out runs/rsac_floor
     voila bench --problem floor_positioning --planner rsac greedy --planner-kwargs rsac.run=runs/rsac_floor
+
+Image problems read VOiLA's frozen encoder with ``--encoder RUN_OR_FILE`` (a ``voila train``
+run folder, even one that ran only ``--stage autoencoder``, or its ``learned_model.pt``)::
+
+    voila train-rl --problem legged_navigation --encoder runs/voila_legged --frames 50000 --out runs/rsac_legged
 """
 from __future__ import annotations
 
@@ -33,6 +38,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     for field, kind in _FIELDS:
         parser.add_argument("--" + field.replace("_", "-"), type=kind, default=None,
                             help=f"default {getattr(defaults, field)}")
+    parser.add_argument("--encoder", default=None, metavar="RUN_OR_FILE",
+                        help="image problems: VOiLA's frozen image encoder (a `voila train` run folder or its "
+                             "learned_model.pt); the networks then read its latent instead of the frames")
     parser.add_argument("--device", default=None, help="cpu (default) or cuda")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     parser.add_argument("--no-resume", action="store_true", help="start the run again instead of continuing it")
@@ -69,11 +77,16 @@ def run(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     problem_kwargs = parse_key_values(args.problem_kwargs)
     build_model(args.problem, problem_kwargs, flag="--problem-kwargs")  # a bad problem fails before any work
+    if args.encoder is not None:
+        from torchrl_voila.rl.encoder import load_encoder
+
+        load_encoder(args.encoder)  # a missing or wrong encoder fails before any work
     check_output_folder(args.out, create=False)
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     summary = train_rsac(args.problem, args.out, frames=args.frames, problem_kwargs=problem_kwargs, config=config,
-                         resume=not args.no_resume, progress=not args.no_progress, logger=args.logger)
+                         resume=not args.no_resume, progress=not args.no_progress, logger=args.logger,
+                         encoder=args.encoder)
     final = summary["final"]
     if final is not None:
         print(f"{args.problem}: {summary['frames']} frames, {summary['updates']} updates, "

@@ -21,10 +21,11 @@ __all__ = ["evaluate_actor"]
 
 
 def evaluate_actor(problem: str, actor, *, episodes: int, seed: int, problem_kwargs: dict | None = None,
-                   device=None, deterministic: bool = True) -> dict:
+                   device=None, deterministic: bool = True, encoder=None) -> dict:
     """Mean discounted return (with its 95 % CI), success rate and steps of ``episodes`` episodes.
 
-    The caller's RNG is left as it was.
+    The caller's RNG is left as it was. ``encoder``: the frozen image encoder the actor's
+    inputs pass through (:class:`~torchrl_voila.rl.RSACPlanner`'s).
 
     Examples:
         >>> from torchrl_voila.envs import make_model
@@ -37,7 +38,7 @@ def evaluate_actor(problem: str, actor, *, episodes: int, seed: int, problem_kwa
     """
     env = make(problem, batch_size=[episodes], seed=seed, device=device, **(problem_kwargs or {}))
     model = env.model
-    policy = RSACPlanner(model, actor=actor, deterministic=deterministic)
+    policy = RSACPlanner(model, actor=actor, encoder=encoder, deterministic=deterministic)
     alive = torch.ones(episodes, dtype=torch.bool, device=env.device)
     returns = torch.zeros(episodes, dtype=torch.float64, device=env.device)
     steps = torch.zeros(episodes, dtype=torch.long, device=env.device)

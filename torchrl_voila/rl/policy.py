@@ -21,8 +21,10 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from torchrl_voila.envs.encoder_transform import ImageEncoderTransform
 from torchrl_voila.io.fileformat import CheckpointError, check_plain_kwargs, load_checkpoint
 from torchrl_voila.rl.config import RSACConfig
+from torchrl_voila.rl.encoder import encoder_from_record, latent_spec, load_encoder
 from torchrl_voila.rl.networks import ACTOR_STATE_KEYS, LAST_ACTION_KEY, NO_ACTION, make_networks
 
 __all__ = ["RSACPlanner", "RUN_CHECKPOINT", "CHECKPOINT_KIND", "load_run"]
@@ -75,6 +77,8 @@ class RSACPlanner(TensorDictModuleBase):
         run: a run folder written by :func:`~torchrl_voila.trainers.rsac.train_rsac`.
         actor: instead of ``run``, an actor from :func:`~torchrl_voila.rl.make_networks`
             (shared, not copied: training-time evaluation uses the live weights).
+        encoder: with ``actor``, the frozen image encoder its inputs pass through (a run
+            trained with one keeps it in its checkpoint: ``run`` needs none).
         deterministic: act with the most likely action (default) or sample.
         seed: seed of the sampling (``deterministic=False``).
         device: where the actor runs (default: the model's device).
@@ -90,9 +94,9 @@ class RSACPlanner(TensorDictModuleBase):
         (torch.Size([5]), torch.Size([1, 1, 8]))
     """
 
-    def __init__(self, model, *, run: str | os.PathLike | None = None, actor=None, deterministic: bool = True,
-                 seed: int | None = 0, device=None, observation_key="observation", action_key="action",
-                 is_init_key="is_init") -> None:
+    def __init__(self, model, *, run: str | os.PathLike | None = None, actor=None, encoder=None,
+                 deterministic: bool = True, seed: int | None = 0, device=None, observation_key="observation",
+                 action_key="action", is_init_key="is_init") -> None:
         super().__init__()
         if (run is None) == (actor is None):
             raise ValueError("RSACPlanner needs exactly one of run= (a `voila train-rl` run folder) or actor=")
@@ -105,14 +109,20 @@ class RSACPlanner(TensorDictModuleBase):
                 raise ValueError(f"RSACPlanner: the run {run} was trained on {expected}, not on {model.name}; "
                                  "evaluate it on its own problem")
             config = dataclasses.replace(config_from_record(state["config"], f"run {run}"), device=str(self.device))
+            if state.get("encoder") is not None:  # the frozen VOiLA encoder the run was trained through
+                encoder = encoder_from_record(state["encoder"], f"run {run}")
             try:
-                actor = make_networks(model.observation_spec, model.action_spec, config).actor
+                spec = model.observation_spec if encoder is None else latent_spec(encoder)
+                actor = make_networks(spec, model.action_spec, config).actor
                 actor.load_state_dict(state["actor"])
             except (RuntimeError, ValueError, KeyError) as err:
                 raise ValueError(f"RSACPlanner: the run {run} does not fit {model.name}'s specs "
                                  f"(problem kwargs {state['problem'].get('kwargs')}?): {err}") from err
             self.record = {"run": str(run), "frames": state["frames"], "problem": state["problem"]}
         self.actor = actor
+        # frames become the encoder's latent, as ImageEncoderTransform made them during training
+        self.encode = None if encoder is None else ImageEncoderTransform(
+            load_encoder(encoder).to(self.device), in_keys=["observation"], out_keys=["observation"])
         self.model = model
         self.deterministic = bool(deterministic)
         self.generator_seed = 0 if seed is None else int(seed)
@@ -153,6 +163,8 @@ class RSACPlanner(TensorDictModuleBase):
                 step.set(key, self.state[key])  # the LSTM zeroes the rows flagged is_init
         mode = ExplorationType.DETERMINISTIC if self.deterministic else ExplorationType.RANDOM
         with torch.no_grad(), set_exploration_type(mode):
+            if self.encode is not None:
+                step = self.encode(step)
             self.actor(step)
         action = step.get("action").long()
         self.state = TensorDict({LAST_ACTION_KEY: action, **{k: step.get(("next", k)) for k in ACTOR_STATE_KEYS}},

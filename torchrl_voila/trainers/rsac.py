@@ -45,6 +45,7 @@ from torchrl_voila.envs.registry import make_model
 from torchrl_voila.io.atomic import atomic_write_json
 from torchrl_voila.io.lock import FolderLockedError, folder_lock
 from torchrl_voila.rl.config import RSACConfig
+from torchrl_voila.rl.encoder import encoder_from_record, encoder_record, latent_spec, load_encoder
 from torchrl_voila.rl.env import make_training_env
 from torchrl_voila.rl.evaluation import evaluate_actor
 from torchrl_voila.rl.loss import make_loss, slice_loss
@@ -116,6 +117,7 @@ def train_rsac(
     verbose: bool = True,
     logger: Any = "csv",
     on_batch: Callable[[int, dict], None] | None = None,
+    encoder: Any = None,
 ) -> dict:
     """Train recurrent SAC on ``problem`` for ``frames`` transitions into ``run_dir``.
 
@@ -131,6 +133,12 @@ def train_rsac(
         logger: a TorchRL ``Logger``, a list of them, or ``"csv"``, ``"auto"``, ``"tensorboard"``,
             ``"wandb"``, ``"mlflow"``, ``"none"``.
         on_batch: ``on_batch(frames, metrics)`` after each collector batch (hooks, tests).
+        encoder: for image observations, VOiLA's frozen image encoder (an ``ImageEncoder``, a
+            learned model file or a ``voila train`` run folder; :func:`~torchrl_voila.rl.encoder.load_encoder`):
+            the env's :class:`~torchrl_voila.envs.ImageEncoderTransform` replaces each frame by
+            its latent, the networks read that, and the checkpoint keeps the encoder. ``None``
+            on a run that has one continues with it; without any, frames go through a CNN
+            trained with each network.
 
     Raises:
         RunMismatchError: the folder holds another kind of run, or a run of another problem
@@ -158,34 +166,43 @@ def train_rsac(
     try:
         with folder_lock(run, what="training run"):
             return _train_locked(problem, run, frames, dict(problem_kwargs or {}), config, resume, progress, verbose,
-                                 logger, on_batch)
+                                 logger, on_batch, encoder)
     except FolderLockedError as exc:
         raise RuntimeError(str(exc)) from None
 
 
-def _train_locked(problem, run, frames, problem_kwargs, config, resume, progress, verbose, logger, on_batch):
+def _train_locked(problem, run, frames, problem_kwargs, config, resume, progress, verbose, logger, on_batch, encoder):
     loggers = _make_loggers(run, logger)
     model = make_model(problem, **problem_kwargs)
     problem_record = {"name": problem, "kwargs": problem_kwargs, "model": model.name}
+    encoder_state = None if encoder is None else encoder_record(load_encoder(encoder), encoder)
     state = None
     if resume and (run / RUN_CHECKPOINT).exists():
         state = load_run(run, map_location=config.device)
         differences = _differences(state, problem_record, config)
+        stored = state.get("encoder")
+        if encoder_state is None:
+            encoder_state = stored  # the run continues through the encoder it was trained with
+        elif (stored or {}).get("checksum") != encoder_state["checksum"]:
+            differences.append(f"image encoder {'none' if stored is None else stored.get('source')}, now {encoder}")
         if differences:
             raise RunMismatchError(f"the run in {run} was trained with {'; '.join(differences)}; use the same "
                                    "settings to continue it, --no-resume to start it again, or another run folder")
-    atomic_write_json(run / "config.json", {"kind": RUN_KIND, "problem": problem_record,
-                                            "config": dataclasses.asdict(config), "frames": frames})
+    atomic_write_json(run / "config.json", {
+        "kind": RUN_KIND, "problem": problem_record, "config": dataclasses.asdict(config), "frames": frames,
+        "encoder": None if encoder_state is None else {k: encoder_state[k] for k in ("source", "kwargs", "checksum")}})
     with torch.random.fork_rng(devices=[]):  # leave the caller's global RNG as it was
         return _run(problem, run, frames, problem_kwargs, problem_record, model, config, state, progress, verbose,
-                    loggers, on_batch)
+                    loggers, on_batch, encoder_state)
 
 
 def _run(problem, run, frames, problem_kwargs, problem_record, model, config, state, progress, verbose, loggers,
-         on_batch):
+         on_batch, encoder_state):
     device = torch.device(config.device)
     torch.manual_seed(config.seed)
-    nets = make_networks(model.observation_spec, model.action_spec, config)
+    encoder = None if encoder_state is None else encoder_from_record(encoder_state, "the image encoder").to(device)
+    nets = make_networks(model.observation_spec if encoder is None else latent_spec(encoder), model.action_spec,
+                         config)
     loss, target_updater = make_loss(nets, model.num_actions, model.discount, config)
     optimizer = torch.optim.Adam(loss.parameters(), lr=config.learning_rate)
     buffer_rng = torch.Generator(device=device)
@@ -195,7 +212,7 @@ def _run(problem, run, frames, problem_kwargs, problem_record, model, config, st
         sampler=SliceSampler(slice_len=config.sampled_slice_len, end_keys=_END_KEYS, strict_length=False),
         batch_size=config.sampled_batch_size, generator=buffer_rng,
     )
-    env = make_training_env(problem, nets, config, problem_kwargs=problem_kwargs, seed=config.seed)
+    env = make_training_env(problem, nets, config, problem_kwargs=problem_kwargs, seed=config.seed, encoder=encoder)
     batch_frames = config.batch_frames(model.max_episode_steps)
     done_frames, updates, wall_time, history, evaluations = 0, 0, 0.0, [], []
     if state is not None:
@@ -241,7 +258,7 @@ def _run(problem, run, frames, problem_kwargs, problem_record, model, config, st
             last = done_frames >= target
             if done_frames >= next_eval or last:
                 result = evaluate_actor(problem, nets.actor, episodes=config.eval_episodes, seed=config.seed + 10_000,
-                                        problem_kwargs=problem_kwargs, device=device)
+                                        problem_kwargs=problem_kwargs, device=device, encoder=encoder)
                 result = {"frames": done_frames, "updates": updates, **result}
                 evaluations.append(result)
                 for logger in loggers:
@@ -256,7 +273,7 @@ def _run(problem, run, frames, problem_kwargs, problem_record, model, config, st
                     next_eval += config.eval_every
                 elapsed = wall_time + time.perf_counter() - start
                 _save(run, problem_record, config, frames, done_frames, updates, elapsed, nets, loss, optimizer,
-                      buffer, buffer_rng, env, history, evaluations)
+                      buffer, buffer_rng, env, history, evaluations, encoder_state)
             if on_batch is not None:
                 on_batch(done_frames, metrics)
     finally:
@@ -298,7 +315,7 @@ def _summary(problem_record, frames, updates, wall_time, evaluations) -> dict:
 
 
 def _save(run, problem_record, config, frames, done_frames, updates, elapsed, nets, loss, optimizer, buffer,
-          buffer_rng, env, history, evaluations) -> None:
+          buffer_rng, env, history, evaluations, encoder_state) -> None:
     state = {
         "problem": problem_record,
         "config": dataclasses.asdict(config),
@@ -313,6 +330,7 @@ def _save(run, problem_record, config, frames, done_frames, updates, elapsed, ne
         "rng": capture_rng_state({"buffer": buffer_rng, **_generators(env)}),
         "history": history,
         "evaluations": evaluations,
+        "encoder": encoder_state,
     }
     save_checkpoint(run / RUN_CHECKPOINT, state, kind=CHECKPOINT_KIND)
     atomic_write_json(run / "training_summary.json", _summary(problem_record, done_frames, updates, elapsed,

@@ -1,0 +1,98 @@
+"""VOiLA's frozen image encoder for the RL baseline: the same 64-d latent the learned model plans in.
+
+The paper's recurrent SAC sees a camera frame through the encoder VOiLA's autoencoder stage
+trained, frozen. :func:`load_encoder` finds that encoder (a learned model file, or a ``voila
+train`` run folder: its ``learned_model.pt``, or, when only ``--stage autoencoder`` ran, the
+finished ``checkpoints/autoencoder.pt``); :func:`encoder_record` and :func:`encoder_from_record`
+put it in a recurrent-SAC checkpoint and take it out again, so a trained run needs nothing
+else to act (``voila bench --planner rsac``). In the env it is applied by
+:class:`~torchrl_voila.envs.ImageEncoderTransform`, which replaces the frame by its latent.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import torch
+from torchrl.data import Unbounded
+
+from torchrl_voila.io.fileformat import CheckpointError, check_plain_kwargs, state_checksum
+from torchrl_voila.modules.autoencoder import ImageEncoder
+
+__all__ = ["encoder_from_record", "encoder_record", "latent_spec", "load_encoder"]
+
+
+def load_encoder(source: str | os.PathLike | torch.nn.Module) -> ImageEncoder:
+    """The frozen :class:`~torchrl_voila.modules.ImageEncoder` of a VOiLA model or training run.
+
+    Args:
+        source: an ``ImageEncoder``; a learned model file (``RUN/learned_model.pt``); or a
+            ``voila train`` run folder of an image problem, whose ``learned_model.pt`` is used,
+            or, if the run stopped after ``--stage autoencoder``, its finished autoencoder stage.
+
+    Examples:
+        >>> import tempfile
+        >>> load_encoder(tempfile.mkdtemp())
+        Traceback (most recent call last):
+        ...
+        torchrl_voila.io.fileformat.CheckpointError: ... holds no image encoder: neither learned_model.pt nor a finished checkpoints/autoencoder.pt; train one with `voila train --data DATA --out ... --stage autoencoder`
+    """
+    if isinstance(source, ImageEncoder):
+        return source.eval().requires_grad_(False)
+    if isinstance(source, torch.nn.Module):
+        raise TypeError(f"an encoder must be an ImageEncoder, got {type(source).__name__}")
+    from torchrl_voila.envs.learned import LearnedPOMDPModel
+
+    path = Path(source)
+    if path.is_file():
+        return LearnedPOMDPModel.load_observation_encoder(path)
+    if not path.is_dir():
+        raise CheckpointError(f"encoder {path} does not exist: give a learned model file or a `voila train` run folder")
+    if (path / "learned_model.pt").is_file():
+        return LearnedPOMDPModel.load_observation_encoder(path / "learned_model.pt")
+    return _stage_encoder(path)
+
+
+def _stage_encoder(run: Path) -> ImageEncoder:
+    """The encoder of a run folder's finished autoencoder stage (built from the run's recorded config)."""
+    import json
+
+    from torchrl_voila.envs.registry import make_model
+    from torchrl_voila.io.fileformat import load_checkpoint
+    from torchrl_voila.trainers.config import IMAGE_STAGE, TrainingConfig, build_autoencoder
+    from torchrl_voila.trainers.stages import restore_networks
+
+    path = run / "checkpoints" / f"{IMAGE_STAGE}.pt"
+    stage = load_checkpoint(path, kind="stage") if path.is_file() else None
+    if stage is None or stage.get("step", 0) < stage.get("total_steps", 1) or not (run / "config.json").is_file():
+        raise CheckpointError(f"{run} holds no image encoder: neither learned_model.pt nor a finished "
+                              f"checkpoints/{IMAGE_STAGE}.pt; train one with `voila train --data DATA --out {run} "
+                              f"--stage {IMAGE_STAGE}`")
+    record = json.loads((run / "config.json").read_text())
+    config = TrainingConfig(**check_plain_kwargs(record["config"], f"{run}/config.json")).validate()
+    task = make_model(record["problem"], **record.get("problem_kwargs", {}))
+    autoencoder, _ = build_autoencoder(task.observation_spec.shape, config)
+    restore_networks({IMAGE_STAGE: autoencoder}, stage, IMAGE_STAGE)
+    return autoencoder.encoder.cpu().eval().requires_grad_(False)
+
+
+def latent_spec(encoder: ImageEncoder) -> Unbounded:
+    """The (unbatched) observation spec of the encoder's latent, what the networks read."""
+    return Unbounded(shape=(int(encoder.latent_dim),), dtype=torch.float32)
+
+
+def encoder_record(encoder: ImageEncoder, source) -> dict:
+    """What a checkpoint keeps of the encoder: where it came from, its arguments, weights and checksum."""
+    weights = {k: v.detach().cpu().clone() for k, v in encoder.state_dict().items()}
+    return {"source": str(source) if not isinstance(source, torch.nn.Module) else None,
+            "kwargs": encoder.constructor_kwargs(), "weights": weights, "checksum": state_checksum(weights)}
+
+
+def encoder_from_record(record: dict, where: str) -> ImageEncoder:
+    """Rebuild the frozen encoder :func:`encoder_record` saved (plain arguments only)."""
+    try:
+        encoder = ImageEncoder(**check_plain_kwargs(record["kwargs"], where))
+        encoder.load_state_dict(record["weights"])
+    except (KeyError, TypeError, RuntimeError) as err:
+        raise CheckpointError(f"{where}: its image encoder cannot be rebuilt ({err})") from err
+    return encoder.eval().requires_grad_(False)
