@@ -351,7 +351,7 @@ def test_image_observations_can_go_through_voilas_frozen_encoder_transform(tmp_p
                            checkpoint_every=2, log_every=1)
     train_voila(tmp_path / "data", tmp_path / "voila", stage="autoencoder", config=voila, progress=False,
                 verbose=False, logger="none")
-    encoder = load_encoder(tmp_path / "voila")  # only the autoencoder stage ran: its checkpoint
+    encoder = load_encoder(tmp_path / "voila", image_shape=(3, 8, 8))  # only the autoencoder stage ran: its checkpoint
     assert isinstance(encoder, ImageEncoder) and encoder.latent_dim == 4
     assert not any(p.requires_grad for p in encoder.parameters())
     frozen = {k: v.clone() for k, v in encoder.state_dict().items()}
@@ -375,4 +375,6 @@ def test_image_observations_can_go_through_voilas_frozen_encoder_transform(tmp_p
         train_rsac("legged_navigation", run, frames=24, problem_kwargs=legged, config=config, progress=False,
                    verbose=False, logger="none", encoder=ImageEncoder((3, 8, 8), 4, channels=(4,)))
     with pytest.raises(CheckpointError, match="holds no image encoder"):
-        load_encoder(tmp_path / "data")
+        load_encoder(tmp_path / "data", image_shape=(3, 8, 8))
+    with pytest.raises(ValueError, match="needs the problem's image_shape"):
+        load_encoder(tmp_path / "voila")

@@ -76,11 +76,11 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--threads must be >= 1, got {args.threads}")
     config = config_from_args(args)
     problem_kwargs = parse_key_values(args.problem_kwargs)
-    build_model(args.problem, problem_kwargs, flag="--problem-kwargs")  # a bad problem fails before any work
+    model = build_model(args.problem, problem_kwargs, flag="--problem-kwargs")  # a bad problem fails before any work
     if args.encoder is not None:
         from torchrl_voila.rl.encoder import load_encoder
 
-        load_encoder(args.encoder)  # a missing or wrong encoder fails before any work
+        load_encoder(args.encoder, image_shape=model.observation_spec.shape)  # so does a missing or wrong encoder
     check_output_folder(args.out, create=False)
     if args.threads is not None:
         torch.set_num_threads(args.threads)

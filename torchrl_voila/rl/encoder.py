@@ -22,17 +22,20 @@ from torchrl_voila.modules.autoencoder import ImageEncoder
 __all__ = ["encoder_from_record", "encoder_record", "latent_spec", "load_encoder"]
 
 
-def load_encoder(source: str | os.PathLike | torch.nn.Module) -> ImageEncoder:
+def load_encoder(source: str | os.PathLike | torch.nn.Module, image_shape=None) -> ImageEncoder:
     """The frozen :class:`~torchrl_voila.modules.ImageEncoder` of a VOiLA model or training run.
 
     Args:
         source: an ``ImageEncoder``; a learned model file (``RUN/learned_model.pt``); or a
             ``voila train`` run folder of an image problem, whose ``learned_model.pt`` is used,
-            or, if the run stopped after ``--stage autoencoder``, its finished autoencoder stage.
+            or, if there is none yet (the run stopped after ``--stage autoencoder``, or is
+            still training later stages), its finished autoencoder stage checkpoint.
+        image_shape: the problem's frame shape ``(C, H, W)``, needed to rebuild an encoder
+            from a stage checkpoint (which records the widths, not the frames).
 
     Examples:
         >>> import tempfile
-        >>> load_encoder(tempfile.mkdtemp())
+        >>> load_encoder(tempfile.mkdtemp(), image_shape=(3, 32, 32))
         Traceback (most recent call last):
         ...
         torchrl_voila.io.fileformat.CheckpointError: ... holds no image encoder: neither learned_model.pt nor a finished checkpoints/autoencoder.pt; train one with `voila train --data DATA --out ... --stage autoencoder`
@@ -50,30 +53,29 @@ def load_encoder(source: str | os.PathLike | torch.nn.Module) -> ImageEncoder:
         raise CheckpointError(f"encoder {path} does not exist: give a learned model file or a `voila train` run folder")
     if (path / "learned_model.pt").is_file():
         return LearnedPOMDPModel.load_observation_encoder(path / "learned_model.pt")
-    return _stage_encoder(path)
+    return _stage_encoder(path, image_shape)
 
 
-def _stage_encoder(run: Path) -> ImageEncoder:
-    """The encoder of a run folder's finished autoencoder stage (built from the run's recorded config)."""
-    import json
-
-    from torchrl_voila.envs.registry import make_model
+def _stage_encoder(run: Path, image_shape) -> ImageEncoder:
+    """The encoder of a run folder's finished autoencoder stage, built from the stage's recorded config."""
     from torchrl_voila.io.fileformat import load_checkpoint
     from torchrl_voila.trainers.config import IMAGE_STAGE, TrainingConfig, build_autoencoder
     from torchrl_voila.trainers.stages import restore_networks
 
     path = run / "checkpoints" / f"{IMAGE_STAGE}.pt"
     stage = load_checkpoint(path, kind="stage") if path.is_file() else None
-    if stage is None or stage.get("step", 0) < stage.get("total_steps", 1) or not (run / "config.json").is_file():
+    if stage is None or stage.get("stage") != IMAGE_STAGE or stage.get("step", 0) < stage.get("total_steps", 1):
         raise CheckpointError(f"{run} holds no image encoder: neither learned_model.pt nor a finished "
                               f"checkpoints/{IMAGE_STAGE}.pt; train one with `voila train --data DATA --out {run} "
                               f"--stage {IMAGE_STAGE}`")
-    record = json.loads((run / "config.json").read_text())
-    config = TrainingConfig(**check_plain_kwargs(record["config"], f"{run}/config.json")).validate()
-    task = make_model(record["problem"], **record.get("problem_kwargs", {}))
-    autoencoder, _ = build_autoencoder(task.observation_spec.shape, config)
+    if image_shape is None:
+        raise ValueError(f"rebuilding the encoder of {path} needs the problem's image_shape (C, H, W)")
+    recorded = check_plain_kwargs({k: list(v) if isinstance(v, tuple) else v for k, v in stage["config"].items()},
+                                  str(path))
+    config = TrainingConfig(**{**recorded, "device": "cpu"}).validate()
+    autoencoder, _ = build_autoencoder(tuple(image_shape), config)
     restore_networks({IMAGE_STAGE: autoencoder}, stage, IMAGE_STAGE)
-    return autoencoder.encoder.cpu().eval().requires_grad_(False)
+    return autoencoder.encoder.eval().requires_grad_(False)
 
 
 def latent_spec(encoder: ImageEncoder) -> Unbounded:

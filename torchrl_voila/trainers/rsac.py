@@ -175,7 +175,8 @@ def _train_locked(problem, run, frames, problem_kwargs, config, resume, progress
     loggers = _make_loggers(run, logger)
     model = make_model(problem, **problem_kwargs)
     problem_record = {"name": problem, "kwargs": problem_kwargs, "model": model.name}
-    encoder_state = None if encoder is None else encoder_record(load_encoder(encoder), encoder)
+    encoder_state = None if encoder is None else encoder_record(
+        load_encoder(encoder, image_shape=model.observation_spec.shape), encoder)
     state = None
     if resume and (run / RUN_CHECKPOINT).exists():
         state = load_run(run, map_location=config.device)
