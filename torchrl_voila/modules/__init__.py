@@ -17,6 +17,7 @@ from torchrl_voila.modules.networks import (
 )
 from torchrl_voila.modules.diffusion import NoiseSchedule, ode_sample
 from torchrl_voila.modules.autoencoder import ImageAutoencoder, ImageDecoder, ImageEncoder
+from torchrl_voila.modules.observation_classifier import ObservationClassifier
 
 __all__ = [
     "ConditionalMLP",
@@ -29,6 +30,7 @@ __all__ = [
     "LikelihoodEnsemble",
     "LikelihoodModel",
     "NoiseSchedule",
+    "ObservationClassifier",
     "ode_sample",
     "sinusoidal_embedding",
     "BeliefPolicy",

@@ -3,10 +3,12 @@ from torchrl_voila.objectives.autoencoder import AutoencoderLoss
 from torchrl_voila.objectives.diffusion import DiffusionLoss
 from torchrl_voila.objectives.distillation import DistillationLoss
 from torchrl_voila.objectives.likelihood import ContrastiveLikelihoodLoss
+from torchrl_voila.objectives.observation_classifier import ObservationClassifierLoss
 
 __all__ = [
     "AutoencoderLoss",
     "ContrastiveLikelihoodLoss",
     "DiffusionLoss",
     "DistillationLoss",
+    "ObservationClassifierLoss",
 ]
