@@ -1,28 +1,35 @@
 """Samples per second: the distilled one-pass Generator vs the diffusion ODE sampler.
 
-Paper section III-B-2: distillation cuts sampling cost by up to 283x. Both samplers are timed
-side by side in one run, on the same batch, with networks of the same size (the generator is
-one pass of an MLP the size of the denoiser; the ODE sampler is ``num_steps`` passes), on CPU
-and, when present, CUDA. Throughput does not depend on the weights, so the networks are
-untrained. The ratio is about the number of ODE steps (a little more: each step also embeds
-the diffusion time); a smaller student (``--generator-hidden``) raises it further.
+Paper section III-B-2: distillation cuts sampling cost by up to 283x; the paper's distilled
+samplers reach about 5.9e4 samples/s on LeggedNavigation (GPU), its diffusion models 2.1e2
+and 7.2e2. Both samplers are timed side by side in one run, on the same batch, on CPU and,
+when present, CUDA. By default the networks are the configuration ``voila train`` trains
+(:class:`~torchrl_voila.trainers.TrainingConfig`: width, layers, the conditioning's Fourier
+features, the generator's own width, the teacher's ``num_ode_steps``) with FloorPositioning's
+dimensions (state 2, observation 4, 9 actions); ``--sample-dim`` etc. change them.
+Throughput does not depend on the weights, so the networks are untrained. The ratio to the
+teacher at its trained step count is mostly that step count (each ODE step also embeds the
+diffusion time); a smaller student (``--generator-hidden``) raises it further.
 
-    python benchmarks/sampler_throughput.py                     # batch 10,000, 32 ODE steps
+    python benchmarks/sampler_throughput.py                     # batch 10,000, the trained configuration
     python benchmarks/sampler_throughput.py --ode-steps 32 128 --json results.json
 """
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
-import tempfile
 import time
 
 import torch
 from tqdm.auto import tqdm
 
+from torchrl_voila.io.atomic import atomic_write_json
 from torchrl_voila.modules import Denoiser, Generator, ode_sample
+from torchrl_voila.trainers.config import TrainingConfig
+
+#: the paper's distilled samplers on LeggedNavigation (GPU), samples per second
+PAPER_SAMPLES_PER_SECOND = 5.9e4
 
 
 def _sync(device: torch.device) -> None:
@@ -51,12 +58,13 @@ def time_interleaved(calls: dict, device: torch.device, rounds: int, progress: b
 
 def benchmark(args, device: torch.device) -> list[dict]:
     torch.manual_seed(0)
+    fourier = dict(cond_fourier_features=args.fourier_features, fourier_scale=args.fourier_scale)
     denoiser = Denoiser(
-        args.sample_dim, args.cond_dim, args.num_actions, hidden_dim=args.hidden, num_layers=args.layers
+        args.sample_dim, args.cond_dim, args.num_actions, hidden_dim=args.hidden, num_layers=args.layers, **fourier
     ).to(device).eval()
     generator = Generator(
         args.sample_dim, args.cond_dim, args.num_actions,
-        hidden_dim=args.generator_hidden or args.hidden, num_layers=args.layers,
+        hidden_dim=args.generator_hidden or args.hidden, num_layers=args.layers, **fourier
     ).to(device).eval()
     rng = torch.Generator(device=device).manual_seed(0)
     cond = torch.randn(args.batch, args.cond_dim, device=device, generator=rng)
@@ -82,24 +90,22 @@ def benchmark(args, device: torch.device) -> list[dict]:
     return rows
 
 
-def write_json_atomically(path: str, payload) -> None:
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=folder, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(payload, f, indent=2)
-    os.replace(tmp, path)
-
-
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    trained = TrainingConfig()
     parser.add_argument("--batch", type=int, default=10_000)
-    parser.add_argument("--ode-steps", type=int, nargs="+", default=[32], help="ODE steps to time (training uses 32)")
-    parser.add_argument("--hidden", type=int, default=256)
-    parser.add_argument("--generator-hidden", type=int, default=None, help="student width (default: --hidden)")
-    parser.add_argument("--layers", type=int, default=3)
-    parser.add_argument("--sample-dim", type=int, default=8)
-    parser.add_argument("--cond-dim", type=int, default=8)
-    parser.add_argument("--num-actions", type=int, default=8)
+    parser.add_argument("--ode-steps", type=int, nargs="+", default=[trained.num_ode_steps],
+                        help=f"ODE steps to time (the teacher's at training: {trained.num_ode_steps})")
+    parser.add_argument("--hidden", type=int, default=trained.hidden_dim)
+    parser.add_argument("--generator-hidden", type=int, default=trained.generator_hidden_dim,
+                        help="student width (default: the trained one, else --hidden)")
+    parser.add_argument("--layers", type=int, default=trained.num_layers)
+    parser.add_argument("--fourier-features", type=int, default=trained.sampler_fourier_features,
+                        help="random Fourier features of the condition (0: none)")
+    parser.add_argument("--fourier-scale", type=float, default=trained.sampler_fourier_scale)
+    parser.add_argument("--sample-dim", type=int, default=2, help="default: FloorPositioning's transition")
+    parser.add_argument("--cond-dim", type=int, default=2)
+    parser.add_argument("--num-actions", type=int, default=9)
     parser.add_argument("--rounds", type=int, default=7, help="timed rounds (each calls every sampler once)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     parser.add_argument("--devices", nargs="+", default=None, help="default: cpu, and cuda when available")
@@ -112,15 +118,21 @@ def main(argv=None) -> int:
     rows = []
     for name in devices:
         rows += benchmark(args, torch.device(name))
+    for row in rows:
+        row["of_paper"] = row["samples_per_second"] / PAPER_SAMPLES_PER_SECOND
     print(f"batch {args.batch}, hidden {args.hidden} x {args.layers} layers "
-          f"(generator hidden {args.generator_hidden or args.hidden}), CPU threads {torch.get_num_threads()}")
-    print(f"{'device':<8}{'sampler':<10}{'steps':>6}{'s/batch':>12}{'samples/s':>14}{'ratio':>9}")
+          f"(generator hidden {args.generator_hidden or args.hidden}), {args.fourier_features} Fourier features "
+          f"(scale {args.fourier_scale}), sample {args.sample_dim} | cond {args.cond_dim} | {args.num_actions} actions, "
+          f"CPU threads {torch.get_num_threads()}, load average {os.getloadavg()[0]:.2f}")
+    print(f"paper (LeggedNavigation, GPU): distilled {PAPER_SAMPLES_PER_SECOND:.1e} samples/s; "
+          f"'of paper' is samples/s over that; 'ratio' is the time over the generator's")
+    print(f"{'device':<8}{'sampler':<10}{'steps':>6}{'s/batch':>12}{'samples/s':>14}{'of paper':>10}{'ratio':>9}")
     for row in rows:
         steps = "-" if row["ode_steps"] is None else row["ode_steps"]
         print(f"{row['device']:<8}{row['sampler']:<10}{steps:>6}{row['seconds_per_batch']:>12.5f}"
-              f"{row['samples_per_second']:>14.3e}{row['ratio']:>9.1f}")
+              f"{row['samples_per_second']:>14.3e}{row['of_paper']:>10.2f}{row['ratio']:>9.1f}")
     if args.json:
-        write_json_atomically(args.json, dict(args=vars(args), rows=rows))
+        atomic_write_json(args.json, dict(args=vars(args), rows=rows))
     return 0
 
 

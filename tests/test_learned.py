@@ -11,7 +11,7 @@ from torchrl.envs.utils import check_env_specs
 from torchrl_voila.envs import LearnedPOMDPModel, POMDPEnv, POMDPInputError, make
 from torchrl_voila.envs.model import POMDPModel
 from torchrl_voila.envs.problems import FloorPositioning, Tiger
-from torchrl_voila.modules import Generator, LikelihoodModel, ParticleFilter
+from torchrl_voila.modules import Generator, LikelihoodEnsemble, LikelihoodModel, ParticleFilter
 from torchrl_voila.planners import RandomPlanner
 from torchrl_voila.trainers.checkpoint import CheckpointError
 
@@ -158,6 +158,49 @@ def test_particle_filter_and_belief_policy_run_unchanged():
     env = make("floor_positioning", seed=0)
     rollout = env.rollout(4, policy=RandomPlanner(model, num_particles=64, seed=0))
     assert rollout["action"].shape == (4,)
+
+
+def test_filter_proposal_skips_f_z_and_rejuvenation_reuses_its_likelihood():
+    model = tiny_model(rejuvenation_scale=0.05)
+    model.likelihood = LikelihoodEnsemble(state_dim=2, num_actions=9, obs_dim=4, members=3, hidden_dim=16,
+                                          fourier_features=4).eval()
+    calls = {"f_Z": 0, "l": 0}
+    model.observation_generator.register_forward_hook(lambda *_: calls.__setitem__("f_Z", calls["f_Z"] + 1))
+    grouped = model.likelihood.grouped_logits
+
+    def counted(*args):
+        calls["l"] += 1
+        return grouped(*args)
+
+    model.likelihood.grouped_logits = counted
+    belief = model.initial_belief(256, task=model.sample_task(2))
+    action, observation = torch.tensor([1, 6]), torch.rand(2, 4)
+    proposal = model.propose(belief, action, observation, generator=torch.Generator().manual_seed(0))
+    assert calls == {"f_Z": 0, "l": 1}
+    # the weight is the tempered likelihood of the proposed state; the proposal is f_T's step
+    expected = model.observation_log_prob(proposal["state"], action[:, None].expand(2, 256),
+                                          observation[:, None].expand(2, 256, 4))
+    torch.testing.assert_close(proposal["log_weight"], expected, atol=1e-5, rtol=1e-5)
+    assert torch.equal(proposal["log_likelihood"], proposal["log_weight"])
+    td = TensorDict({"state": belief["state"], "action": action[:, None].expand(2, 256)}, [2, 256])
+    stepped = model.step(td, generator=torch.Generator().manual_seed(0))["next"]
+    assert torch.equal(stepped["state", "position"], proposal["state", "position"])  # omega_T drawn first
+    _, terminal = model.reward_and_termination(belief["state"], td["action"], proposal["state"])
+    assert torch.equal(proposal["terminated"], terminal)
+    # rejuvenation given l(s) computes l at the moves only, and moves exactly as without it
+    calls["l"] = 0
+    given = model.rejuvenate(belief, action, observation, generator=torch.Generator().manual_seed(1),
+                             log_likelihood=model._grouped_log_prob(belief["state"], action, observation))
+    assert calls["l"] == 2  # the argument's, then the moves'
+    calls["l"] = 0
+    recomputed = model.rejuvenate(belief, action, observation, generator=torch.Generator().manual_seed(1))
+    assert calls["l"] == 2
+    assert torch.equal(given["state", "position"], recomputed["state", "position"])
+    assert not torch.equal(given["state", "position"], belief["state", "position"])
+    # a whole filter update: one likelihood pass to weigh, one for the moves; never f_Z
+    calls.update({"f_Z": 0, "l": 0})
+    ParticleFilter(model).update(belief, action, observation, generator=torch.Generator().manual_seed(2))
+    assert calls == {"f_Z": 0, "l": 2}
 
 
 def test_save_load_round_trip_and_damaged_files(tmp_path):

@@ -125,7 +125,7 @@ class LearnedPOMDPModel(POMDPModel):
         transition_residual: ``f_T`` returns the step ``s' - s`` (default ``False``: ``s'``).
         rejuvenation_scale: the particle filter's roughening after resampling, as a fraction
             of each state feature's standard deviation in the training data (default 0.03;
-            0 turns it off). See :meth:`_rejuvenate`.
+            0 turns it off). See :meth:`_metropolis_rejuvenate`.
         likelihood_exponent: the power ``beta`` of the tempered likelihood ``exp(l)^beta``
             that weights particles in the filter, the planner's tree and rejuvenation (default
             0.3; 1 is the likelihood as trained). See :meth:`_observation_log_prob`.
@@ -339,18 +339,23 @@ class LearnedPOMDPModel(POMDPModel):
         here, one per row: the particle filter encodes its one frame first) or latents."""
         return super().observation_log_prob(next_state, action, self.encode_observation(observation), validate=validate)
 
-    def rejuvenate(self, belief, action, observation, *, prior=None, generator=None):
-        """As for every model; ``observation`` may be frames or latents (see :meth:`observation_log_prob`)."""
-        return super().rejuvenate(belief, action, self.encode_observation(observation), prior=prior,
-                                  generator=generator)
+    def rejuvenate(self, belief, action, observation, *, prior=None, generator=None, log_likelihood=None):
+        """As for every model; ``observation`` may be frames or latents (see :meth:`observation_log_prob`).
+
+        ``log_likelihood`` ``[B, P]``, when given, is the current particles' tempered
+        log-likelihood (what :meth:`propose` returned, at the resampled particles): the
+        Metropolis test then computes ``l`` at the proposed moves only.
+        """
+        return self._metropolis_rejuvenate(belief, action, self.encode_observation(observation),
+                                           self._gen(generator), log_likelihood)
 
     # ------------------------------------------------------------------ learned parts
     def _noise(self, n: int, dim: int, generator: torch.Generator) -> torch.Tensor:
         # Drawn on the generator's device (a CPU generator may drive a CUDA model).
         return torch.randn(n, dim, generator=generator, device=generator.device).to(self.device)
 
-    @torch.no_grad()
-    def _step(self, state, action, generator):
+    def _transition(self, state, action, generator):
+        """``s' = f_T(s, a, tau * omega_T)`` for flat rows ``[N]`` (no observation drawn)."""
         n = action.shape[0]
         state_vector = self.state_codec.encode(state)
         omega_t = self._noise(n, self.target_codec.dim, generator)
@@ -359,7 +364,12 @@ class LearnedPOMDPModel(POMDPModel):
         sample = self.transition_generator(state_vector, action, omega_t)  # s' = f_T(s, a, omega_T)
         if self.transition_residual:  # f_T gave the step s' - s (the target is the input's prefix)
             sample = state_vector[:, : self.target_codec.dim] + sample
-        next_state = self._next_state(state, sample)
+        return self._next_state(state, sample)
+
+    @torch.no_grad()
+    def _step(self, state, action, generator):
+        n = action.shape[0]
+        next_state = self._transition(state, action, generator)
         # Condition f_Z on the state actually returned (projected into the state space).
         next_vector = self.state_codec.encode(next_state)
         omega_z = self._noise(n, self.observation_codec.dim, generator)
@@ -375,6 +385,51 @@ class LearnedPOMDPModel(POMDPModel):
             batch_size=[n],
             device=self.device,
         )
+
+    @torch.no_grad()
+    def _propose(self, belief, action, observation, generator):
+        """The bootstrap proposal without ``f_Z``: the filter needs ``s'`` and its weight, not a
+        simulated observation. The weight ``log_weight`` is also returned as
+        ``"log_likelihood"`` so that :meth:`rejuvenate` reuses it at the resampled particles."""
+        b, p = belief.batch_size
+        state = belief["state"].reshape(b * p)
+        flat_action = action.reshape(b, 1).expand(b, p).reshape(b * p)
+        next_state = self._transition(state, flat_action, generator)
+        _, terminated = self.task_model.reward_and_termination(state, flat_action, next_state)
+        next_state = next_state.reshape(b, p)
+        log_w = self._grouped_log_prob(next_state, action, observation)
+        out = belief.copy()  # filter memory, if any, carried unchanged
+        out.set("state", next_state)
+        out.set("terminated", terminated.bool().reshape(b, p))
+        out.set("log_weight", log_w)
+        out.set("log_likelihood", log_w)
+        return out
+
+    def _grouped_log_prob(self, next_state, action, observation) -> torch.Tensor:
+        """:meth:`_observation_log_prob` ``[B, P]`` of ``P`` states per row's ``(a, o)``
+        (``next_state`` ``[B, P]``, ``action`` ``[B]``, ``observation`` ``[B, *obs]``).
+
+        A likelihood with ``grouped_logits`` (:class:`~torchrl_voila.modules.LikelihoodModel`,
+        :class:`~torchrl_voila.modules.LikelihoodEnsemble`) computes the ``(a, o)`` half of
+        its first layer once per row; any other is called on rows expanded to ``[B * P]``.
+        """
+        b, p = next_state.batch_size
+        state_vector = self.state_codec.encode(next_state.reshape(b * p)).reshape(b, p, -1)
+        observation_vector = self.observation_codec.encode(observation)
+        if hasattr(self.likelihood, "grouped_logits"):
+            logits = self.likelihood.grouped_logits(state_vector, action, observation_vector)
+        else:
+            logits = self.likelihood(
+                state_vector.reshape(b * p, -1), action.reshape(b, 1).expand(b, p).reshape(b * p),
+                observation_vector.unsqueeze(1).expand(b, p, -1).reshape(b * p, -1),
+            ).reshape(b, p)
+        log_w = self.likelihood_exponent * logits.float()
+        if self.observation_check > 0:
+            flat_action = action.reshape(b, 1).expand(b, p).reshape(b * p)
+            flat_observation = observation_vector.unsqueeze(1).expand(b, p, -1).reshape(b * p, -1)
+            log_w = log_w - self._observation_check_penalty(
+                state_vector.reshape(b * p, -1), flat_action, flat_observation).reshape(b, p)
+        return log_w
 
     def _next_state(self, state, target_vector: torch.Tensor):
         """``s'`` from an encoding of its dynamic leaves: decoded into the spec, static leaves
@@ -448,8 +503,11 @@ class LearnedPOMDPModel(POMDPModel):
                 return normalizer.scale.to(self.device)
         return torch.ones(dim, device=self.device)
 
-    @torch.no_grad()
     def _rejuvenate(self, belief, action, observation, prior, generator):
+        return self._metropolis_rejuvenate(belief, action, observation, generator, None)
+
+    @torch.no_grad()
+    def _metropolis_rejuvenate(self, belief, action, observation, generator, log_likelihood):
         """Roughening with a likelihood check: one Metropolis move per particle.
 
         After resampling, a sharp learned ``f_T`` on deterministic dynamics leaves copies of a
@@ -470,17 +528,15 @@ class LearnedPOMDPModel(POMDPModel):
         b, p = belief.batch_size
         state = belief["state"].reshape(b * p)
         flat_action = action.reshape(b, 1).expand(b, p).reshape(b * p)
-        flat_observation = observation.unsqueeze(1).expand(b, p, *observation.shape[1:]).reshape(
-            b * p, *observation.shape[1:]
-        )
         vector = self.state_codec.encode(state)
         dim = self.target_codec.dim  # only the dynamic leaves move (the input's prefix)
         scale = self._state_feature_scale()[:dim]
         step = self._noise(b * p, dim, generator) * (self.rejuvenation_scale * scale)
         proposal = self._next_state(state, vector[:, :dim] + step)
-        log_ratio = self._observation_log_prob(proposal, flat_action, flat_observation) - self._observation_log_prob(
-            state, flat_action, flat_observation
-        )
+        if log_likelihood is None:
+            log_likelihood = self._grouped_log_prob(belief["state"], action, observation)
+        log_ratio = (self._grouped_log_prob(proposal.reshape(b, p), action, observation)
+                     - log_likelihood).reshape(b * p)
         log_u = torch.rand(b * p, generator=generator, device=generator.device).to(self.device).log()
         _, terminal = self.task_model.reward_and_termination(state, flat_action, proposal)
         accept = (log_u < log_ratio) & ~terminal.reshape(b * p).bool()

@@ -379,12 +379,15 @@ class POMDPModel(PicklableGenerators, abc.ABC):
         *,
         prior: TensorDictBase | None = None,
         generator: torch.Generator | None = None,
+        log_likelihood: torch.Tensor | None = None,
     ) -> TensorDictBase:
         """The problem's particle rejuvenation after a filter update (default: none).
 
         ``belief`` has batch ``[B, P]``, ``action`` ``[B]``, ``observation`` ``[B, *obs]``;
         ``prior`` is the belief before the update (same batch), for problems that redraw
-        from pre-update marginals.
+        from pre-update marginals. ``log_likelihood`` ``[B, P]``, when the caller has it, is
+        what :meth:`propose` returned as ``"log_likelihood"`` for these (resampled) particles,
+        so that a rejuvenation that weighs them need not compute it again (ignored here).
         """
         return self._rejuvenate(belief, action, observation, prior, self._gen(generator))
 
@@ -405,7 +408,10 @@ class POMDPModel(PicklableGenerators, abc.ABC):
         :meth:`_initial_filter_memory`), ``action`` ``[B]``, ``observation`` ``[B, *obs]``;
         inputs are trusted (the filter has checked them). Returns the proposed, not yet
         resampled belief ``[B, P]`` with two more keys: ``"terminated"`` and ``"log_weight"``
-        (``float32``, the log importance weight; ``-inf`` = impossible).
+        (``float32``, the log importance weight; ``-inf`` = impossible), and optionally a
+        third, ``"log_likelihood"``: the particles' observation log-likelihood as the
+        model's :meth:`rejuvenate` uses it, which the filter passes back to it at the
+        resampled particles (:class:`~torchrl_voila.envs.LearnedPOMDPModel` does this).
 
         The default is the bootstrap proposal: sample ``s' ~ T(s, a)`` and weigh by
         ``log p(o | s', a)``. A problem that can draw part of ``s'`` from its posterior

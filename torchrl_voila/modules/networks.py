@@ -94,7 +94,23 @@ def fourier_encode(x: torch.Tensor, frequencies: torch.Tensor) -> torch.Tensor:
         torch.Size([3, 18])
     """
     angle = 2 * math.pi * (x @ frequencies)
-    return torch.cat([x, angle.sin(), angle.cos()], dim=-1)
+    if torch.is_grad_enabled():
+        return torch.cat([x, angle.sin(), angle.cos()], dim=-1)
+    # Inference: write the parts into one buffer (a cat of three copies costs as much as sin)
+    d, f = x.shape[-1], angle.shape[-1]
+    out = x.new_empty(*x.shape[:-1], d + 2 * f)
+    out[..., :d] = x
+    torch.sin(angle, out=out[..., d:d + f])
+    torch.cos(angle, out=out[..., d + f:])
+    return out
+
+
+def _add_into(h: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
+    """``h + other`` written into ``h`` when the result has ``h``'s shape (``h`` a fresh
+    intermediate, no autograd), else a new tensor (``other`` broadcasts ``h`` up)."""
+    if torch.broadcast_shapes(h.shape, other.shape) == h.shape:
+        return h.add_(other)
+    return h + other
 
 
 def _check_features(owner: str, name: str, value, batch: torch.Size, dim: int) -> None:
@@ -377,17 +393,39 @@ class ConditionalMLP(_Wrappable):
         return self.input_projection(x) if self.input_projection is not None else 0.0
 
     def project_condition(self, cond, action, t=None) -> torch.Tensor:
-        """First-layer contribution of ``cond``, ``action`` and ``t`` (unchecked)."""
+        """First-layer contribution of ``cond``, ``action`` and ``t`` (unchecked; a fresh tensor)."""
         h = self.action_embedding(action)
+        add = _add_into if not torch.is_grad_enabled() else torch.add
         if self.cond_projection is not None:
-            h = h + self.cond_projection(cond)
+            h = add(h, self.cond_projection(cond))
         if self.time_projection is not None:
-            h = h + self.time_projection(sinusoidal_embedding(t, self.time_embedding_dim))
+            h = add(h, self.time_projection(sinusoidal_embedding(t, self.time_embedding_dim)))
         return h
+
+    def run_body(self, h: torch.Tensor) -> torch.Tensor:
+        """The layers after the first, on the first layer's pre-activation ``h`` (unchecked).
+
+        Without autograd the activations overwrite ``h``, which must then be a tensor nobody
+        else holds (a fresh first-layer sum): at 20K particles, a new buffer per activation
+        costs about as much as the activation itself.
+        """
+        if torch.is_grad_enabled():
+            return self.body(h)
+        for layer in self.body:
+            h = nn.functional.silu(h, inplace=True) if isinstance(layer, nn.SiLU) else layer(h)
+        return h
+
+    def first_layer(self, x, cond, action, t=None) -> torch.Tensor:
+        """``W_x x + W_c cond + E[a] (+ W_t emb(t))``, unchecked."""
+        h = self.project_condition(cond, action, t)
+        x_part = self.project_input(x)
+        if not isinstance(x_part, torch.Tensor):
+            return h
+        return _add_into(h, x_part) if not torch.is_grad_enabled() else h + x_part
 
     def forward(self, x, cond, action, t=None) -> torch.Tensor:
         self.check_inputs(x, cond, action, t)
-        return self.body(self.project_input(x) + self.project_condition(cond, action, t))
+        return self.run_body(self.first_layer(x, cond, action, t))
 
 
 class Denoiser(_Wrappable):
@@ -455,8 +493,7 @@ class Denoiser(_Wrappable):
 
     def predict_velocity(self, x_t, t, encoded_cond, action) -> torch.Tensor:
         """``v_hat`` without input checks, ``cond`` already encoded by ``_encode_cond`` (the sampler's hot loop)."""
-        net = self.net
-        return net.body(net.project_input(x_t) + net.project_condition(encoded_cond, action, t))
+        return self.net.run_body(self.net.first_layer(x_t, encoded_cond, action, t))
 
     def forward(self, x_t, t, cond, action) -> torch.Tensor:
         batch = self.check_inputs(cond, action, x_t, sample_name="x_t")
@@ -529,10 +566,7 @@ class Generator(_Wrappable):
         if self.cond_dim:
             _check_features(self.name, "cond", cond, batch, self.cond_dim)
         _check_features(self.name, "noise", noise, batch, self.sample_dim)
-        z = self.net.body(
-            self.net.project_input(noise)
-            + self.net.project_condition(self._encode_cond(cond), action)
-        )
+        z = self.net.run_body(self.net.first_layer(noise, self._encode_cond(cond), action))
         return self.sample_normalizer.denormalize(z)
 
     def sample(self, cond, action, *, generator: torch.Generator | None = None) -> torch.Tensor:
@@ -610,20 +644,22 @@ class LikelihoodModel(_Wrappable):
     def _features(self, x: torch.Tensor, name: str) -> torch.Tensor:
         return fourier_encode(x, getattr(self, name)) if self.fourier_features else x
 
-    def _state_part(self, next_state, action):
-        state = self.state_normalizer.normalize(next_state) if self.state_dim else None
-        if state is not None:
-            state = self._features(state, "state_frequencies")
-        return self.net.project_condition(state, action)
+    def state_projection(self, next_state) -> torch.Tensor | float:
+        """First-layer contribution of ``s'`` ``[..., state_dim]`` (unchecked; 0 without a state)."""
+        if not self.state_dim:
+            return 0.0
+        state = self._features(self.state_normalizer.normalize(next_state), "state_frequencies")
+        return self.net.cond_projection(state)
 
-    def _observation_part(self, observation):
+    def observation_projection(self, observation) -> torch.Tensor:
+        """First-layer contribution of ``o`` ``[..., obs_dim]`` (unchecked)."""
         obs = self._features(self.observation_normalizer.normalize(observation), "observation_frequencies")
         return self.net.project_input(obs)
 
     def forward(self, next_state, action, observation) -> torch.Tensor:
         self._check(next_state, action, observation)
-        h = self._state_part(next_state, action) + self._observation_part(observation)
-        return self.net.body(h).squeeze(-1)
+        h = self.state_projection(next_state) + self.net.action_embedding(action) + self.observation_projection(observation)
+        return self.net.run_body(h).squeeze(-1)
 
     def pairwise_logits(self, next_state, action, observation) -> torch.Tensor:
         """``l(s'_i, a_i, o_j)`` for every ``i < N``, ``j < M``: ``[N, M]`` in one batched call.
@@ -638,9 +674,35 @@ class LikelihoodModel(_Wrappable):
                 f"{tuple(observation.shape) if isinstance(observation, torch.Tensor) else type(observation).__name__}"
             )
         self._check(next_state, action, observation, obs_batch=observation.shape[:1])
-        state_part = self._state_part(next_state, action)  # [N, H]
-        obs_part = self._observation_part(observation)  # [M, H]
-        return self.net.body(state_part.unsqueeze(1) + obs_part.unsqueeze(0)).squeeze(-1)
+        state_part = self.state_projection(next_state) + self.net.action_embedding(action)  # [N, H]
+        obs_part = self.observation_projection(observation)  # [M, H]
+        return self.net.run_body(state_part.unsqueeze(1) + obs_part.unsqueeze(0)).squeeze(-1)
+
+    def shared_projection(self, action, observation) -> torch.Tensor:
+        """First-layer contribution of ``(a, o)`` ``[B, H]``: the part every particle of a row shares."""
+        return self.net.action_embedding(action) + self.observation_projection(observation)
+
+    def grouped_logits(self, next_state, action, observation) -> torch.Tensor:
+        """``l(s'_bp, a_b, o_b)`` ``[B, P]`` of ``P`` states per ``(a, o)``: a particle filter's weights.
+
+        ``next_state`` is ``[B, P, state_dim]``, ``action`` ``[B]``, ``observation``
+        ``[B, obs_dim]``. The first layer's ``(a, o)`` half is computed once per row, not
+        once per particle (unchecked: for hot paths whose inputs are trusted).
+
+        Examples:
+            >>> lik = LikelihoodModel(state_dim=3, num_actions=2, obs_dim=4, hidden_dim=16)
+            >>> s, a, o = torch.randn(2, 5, 3), torch.tensor([0, 1]), torch.randn(2, 4)
+            >>> expanded = lik(s, a[:, None].expand(2, 5), o[:, None].expand(2, 5, 4))
+            >>> torch.allclose(lik.grouped_logits(s, a, o), expanded, atol=1e-5)
+            True
+        """
+        state_part = self.state_projection(next_state)
+        shared = self.shared_projection(action, observation).unsqueeze(-2)
+        if isinstance(state_part, torch.Tensor) and not torch.is_grad_enabled():
+            h = state_part.add_(shared)  # a fresh tensor: no second [B, P, H] buffer
+        else:
+            h = (state_part + shared).expand(*next_state.shape[:-1], -1)
+        return self.net.run_body(h).squeeze(-1)
 
 
 class LikelihoodEnsemble(_Wrappable):
@@ -697,6 +759,25 @@ class LikelihoodEnsemble(_Wrappable):
 
     def forward(self, next_state, action, observation) -> torch.Tensor:
         return torch.stack([member(next_state, action, observation) for member in self.members]).mean(0)
+
+    def grouped_logits(self, next_state, action, observation) -> torch.Tensor:
+        """The members' mean :meth:`LikelihoodModel.grouped_logits` ``[B, P]`` (unchecked).
+
+        The members run one after the other: on this CPU, stacking their weights into one
+        batched matmul per layer was slower (0.35 s against 0.23 s for a 20K-particle filter
+        update, benchmarks/filter_update.py's network sizes).
+
+        Examples:
+            >>> lik = LikelihoodEnsemble(state_dim=3, num_actions=2, obs_dim=4, members=3, hidden_dim=16)
+            >>> s, a, o = torch.randn(2, 5, 3), torch.tensor([0, 1]), torch.randn(2, 4)
+            >>> expanded = lik(s, a[:, None].expand(2, 5), o[:, None].expand(2, 5, 4))
+            >>> torch.allclose(lik.grouped_logits(s, a, o), expanded, atol=1e-5)
+            True
+        """
+        total = self.members[0].grouped_logits(next_state, action, observation)
+        for member in self.members[1:]:
+            total = total + member.grouped_logits(next_state, action, observation)
+        return total / len(self.members)
 
     def pairwise_logits(self, next_state, action, observation) -> torch.Tensor:
         """The members' mean :meth:`LikelihoodModel.pairwise_logits` ``[N, M]``."""

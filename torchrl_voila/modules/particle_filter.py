@@ -5,7 +5,9 @@ proposal (:meth:`~torchrl_voila.envs.POMDPModel.propose`; by default the bootstr
 ``model.step`` under the executed action, then ``model.observation_log_prob`` of the real
 observation), give zero weight to particles that reached a terminal state (the real episode
 went on), resample (with any per-particle filter memory the model keeps beside the state),
-then apply the problem's own rejuvenation. All of it is batched over ``B`` and ``P``.
+then apply the problem's own rejuvenation (given the proposal's per-particle
+``"log_likelihood"`` at the resampled particles when the proposal returned one). All of it is
+batched over ``B`` and ``P``.
 
 Depletion (every weight of a row zero or NaN, i.e. the observation is impossible under all
 particles) never crashes and never yields NaN: the row keeps its non-terminal propagated
@@ -163,7 +165,9 @@ class ParticleFilter(TensorDictModuleBase):
         # it finite, and then a depleted row would go unnoticed).
         log_w = torch.nan_to_num(proposal["log_weight"].float(), nan=-torch.inf, neginf=-torch.inf)
         log_w = log_w.masked_fill(terminated, -torch.inf)
-        proposal = proposal.exclude("terminated", "log_weight")
+        # The model's own per-particle log-likelihood, if it returned one: rejuvenation reuses it.
+        log_likelihood = proposal.get("log_likelihood", None)
+        proposal = proposal.exclude("terminated", "log_weight", "log_likelihood")
 
         # ESS of the real importance weights: 0 for a depleted row, before any fallback.
         ess = effective_sample_size(log_w)
@@ -199,5 +203,10 @@ class ParticleFilter(TensorDictModuleBase):
                 fresh = fresh.unsqueeze(0).expand(int(depleted.sum()), p)
             new_belief[depleted] = fresh
         if self.apply_rejuvenation:
-            new_belief = model.rejuvenate(new_belief, action, observation, prior=belief, generator=gen)
+            if log_likelihood is not None and not depleted.any():  # a fallback row holds other particles
+                log_likelihood = log_likelihood[rows, idx]
+            else:
+                log_likelihood = None
+            new_belief = model.rejuvenate(new_belief, action, observation, prior=belief, generator=gen,
+                                          log_likelihood=log_likelihood)
         return new_belief, ess
