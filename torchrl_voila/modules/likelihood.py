@@ -1,0 +1,215 @@
+"""VOiLA's learned observation likelihood ``l(s', a, o)`` (paper section III-B-2), one model or
+an ensemble of them.
+
+``exp(l)`` is a relative weight: the networks are trained contrastively
+(:class:`~torchrl_voila.objectives.LikelihoodLoss`), so ``l`` is the log-likelihood up to a
+function of ``o``, which cancels when a filter normalises its weights.
+"""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from torchrl_voila.envs.validation import POMDPInputError
+from torchrl_voila.modules.features import fourier_encode, fourier_frequencies
+from torchrl_voila.modules.normalizer import FeatureNormalizer
+from torchrl_voila.modules.trunk import ConditionalMLP, _check_features, _Wrappable
+
+__all__ = ["LikelihoodEnsemble", "LikelihoodModel"]
+
+
+class LikelihoodModel(_Wrappable):
+    """Unnormalised observation log-likelihood ``l(s', a, o)`` (``exp(l)``: relative particle weights).
+
+    Examples:
+        >>> lik = LikelihoodModel(state_dim=3, num_actions=2, obs_dim=4, hidden_dim=16)
+        >>> s, a, o = torch.randn(5, 3), torch.randint(2, (5,)), torch.randn(6, 4)
+        >>> lik(s, a, o[:5]).shape, lik.pairwise_logits(s, a, o).shape
+        (torch.Size([5]), torch.Size([5, 6]))
+    """
+
+    default_in_keys = ("next_state", "action", "observation")
+    default_out_keys = ("log_likelihood",)
+    normalized_inputs = ("state_normalizer", "observation_normalizer")
+
+    def __init__(
+        self,
+        state_dim: int,
+        num_actions: int,
+        obs_dim: int,
+        hidden_dim: int = 256,
+        num_layers: int = 3,
+        fourier_features: int = 0,
+        fourier_scale: float = 5.0,
+        fourier_seed: int = 0,
+    ) -> None:
+        super().__init__()
+        if obs_dim < 1:
+            raise ValueError(f"LikelihoodModel: obs_dim must be >= 1, got {obs_dim}")
+        if fourier_features < 0:
+            raise ValueError(f"LikelihoodModel: fourier_features must be >= 0, got {fourier_features}")
+        self.state_dim, self.num_actions, self.obs_dim = int(state_dim), int(num_actions), int(obs_dim)
+        self.fourier_features = int(fourier_features)
+        extra = 2 * self.fourier_features
+        self.net = ConditionalMLP(
+            obs_dim + extra, 1, num_actions=num_actions, cond_dim=state_dim + extra if state_dim else 0,
+            hidden_dim=hidden_dim, num_layers=num_layers,
+        )
+        # Random Fourier features of the standardised inputs (fixed, part of the state_dict):
+        # a sharp sensor makes l vary over a few hundredths of a standard deviation, which a
+        # plain MLP on raw inputs smooths over.
+        if self.fourier_features:
+            gen = torch.Generator().manual_seed(int(fourier_seed))
+            self.register_buffer("state_frequencies",
+                                 fourier_frequencies(self.state_dim, self.fourier_features, fourier_scale, gen))
+            self.register_buffer("observation_frequencies",
+                                 fourier_frequencies(self.obs_dim, self.fourier_features, fourier_scale, gen))
+        self.net.check_input_values = False
+        self.state_normalizer = FeatureNormalizer(state_dim)
+        self.observation_normalizer = FeatureNormalizer(obs_dim)
+
+    def _check(self, next_state, action, observation, obs_batch=None) -> torch.Size:
+        batch = self._check_action(action)
+        if self.state_dim:
+            _check_features(self.name, "next_state", next_state, batch, self.state_dim)
+        _check_features(self.name, "observation", observation, batch if obs_batch is None else obs_batch, self.obs_dim)
+        return batch
+
+    def _features(self, x: torch.Tensor, name: str) -> torch.Tensor:
+        return fourier_encode(x, getattr(self, name)) if self.fourier_features else x
+
+    def state_projection(self, next_state) -> torch.Tensor | float:
+        """First-layer contribution of ``s'`` ``[..., state_dim]`` (unchecked; 0 without a state)."""
+        if not self.state_dim:
+            return 0.0
+        state = self._features(self.state_normalizer.normalize(next_state), "state_frequencies")
+        return self.net.cond_projection(state)
+
+    def observation_projection(self, observation) -> torch.Tensor:
+        """First-layer contribution of ``o`` ``[..., obs_dim]`` (unchecked)."""
+        obs = self._features(self.observation_normalizer.normalize(observation), "observation_frequencies")
+        return self.net.project_input(obs)
+
+    def forward(self, next_state, action, observation) -> torch.Tensor:
+        self._check(next_state, action, observation)
+        h = self.state_projection(next_state) + self.net.action_embedding(action) + self.observation_projection(observation)
+        return self.net.run_body(h).squeeze(-1)
+
+    def pairwise_logits(self, next_state, action, observation) -> torch.Tensor:
+        """``l(s'_i, a_i, o_j)`` for every ``i < N``, ``j < M``: ``[N, M]`` in one batched call.
+
+        Cost and memory scale with ``N * M * hidden_dim``: keep contrastive batches moderate.
+        """
+        if not isinstance(action, torch.Tensor) or action.dim() != 1:
+            raise POMDPInputError("LikelihoodModel.pairwise_logits: action must be a 1-D tensor [N]")
+        if not isinstance(observation, torch.Tensor) or observation.dim() != 2:
+            raise POMDPInputError(
+                f"LikelihoodModel.pairwise_logits: observation must be [M, {self.obs_dim}], got "
+                f"{tuple(observation.shape) if isinstance(observation, torch.Tensor) else type(observation).__name__}"
+            )
+        self._check(next_state, action, observation, obs_batch=observation.shape[:1])
+        state_part = self.state_projection(next_state) + self.net.action_embedding(action)  # [N, H]
+        obs_part = self.observation_projection(observation)  # [M, H]
+        return self.net.run_body(state_part.unsqueeze(1) + obs_part.unsqueeze(0)).squeeze(-1)
+
+    def shared_projection(self, action, observation) -> torch.Tensor:
+        """First-layer contribution of ``(a, o)`` ``[B, H]``: the part every particle of a row shares."""
+        return self.net.action_embedding(action) + self.observation_projection(observation)
+
+    def grouped_logits(self, next_state, action, observation) -> torch.Tensor:
+        """``l(s'_bp, a_b, o_b)`` ``[B, P]`` of ``P`` states per ``(a, o)``: a particle filter's weights.
+
+        ``next_state`` is ``[B, P, state_dim]``, ``action`` ``[B]``, ``observation``
+        ``[B, obs_dim]``. The first layer's ``(a, o)`` half is computed once per row, not
+        once per particle (unchecked: for hot paths whose inputs are trusted).
+
+        Examples:
+            >>> lik = LikelihoodModel(state_dim=3, num_actions=2, obs_dim=4, hidden_dim=16)
+            >>> s, a, o = torch.randn(2, 5, 3), torch.tensor([0, 1]), torch.randn(2, 4)
+            >>> expanded = lik(s, a[:, None].expand(2, 5), o[:, None].expand(2, 5, 4))
+            >>> torch.allclose(lik.grouped_logits(s, a, o), expanded, atol=1e-5)
+            True
+        """
+        state_part = self.state_projection(next_state)
+        shared = self.shared_projection(action, observation).unsqueeze(-2)
+        if isinstance(state_part, torch.Tensor) and not torch.is_grad_enabled():
+            h = state_part.add_(shared)  # a fresh tensor: no second [B, P, H] buffer
+        else:
+            h = (state_part + shared).expand(*next_state.shape[:-1], -1)
+        return self.net.run_body(h).squeeze(-1)
+
+
+class LikelihoodEnsemble(_Wrappable):
+    """The mean logit of ``members`` :class:`LikelihoodModel` s, each with its own init and Fourier features.
+
+    Why: a learned likelihood's error on states the sensor cannot tell apart (FloorPositioning's
+    mirrored floors) is about half a nat per update with no consistent sign, and the filter
+    multiplies the updates; members trained on their own minibatches err nearly independently,
+    so the mean of ``K`` shrinks that error by about ``sqrt(K)`` (docs/voila.md, "A likelihood
+    ensemble"). Each member is trained with its own contrastive loss (the trainer does it).
+
+    Examples:
+        >>> lik = LikelihoodEnsemble(state_dim=3, num_actions=2, obs_dim=4, members=3, hidden_dim=16)
+        >>> s, a, o = torch.randn(5, 3), torch.randint(2, (5,)), torch.randn(6, 4)
+        >>> lik(s, a, o[:5]).shape, lik.pairwise_logits(s, a, o).shape
+        (torch.Size([5]), torch.Size([5, 6]))
+    """
+
+    default_in_keys = LikelihoodModel.default_in_keys
+    default_out_keys = LikelihoodModel.default_out_keys
+
+    def __init__(self, state_dim: int, num_actions: int, obs_dim: int, members: int = 3, **member_kwargs) -> None:
+        super().__init__()
+        if int(members) != members or members < 1:
+            raise ValueError(f"LikelihoodEnsemble: members must be an integer >= 1, got {members}")
+        if "fourier_seed" in member_kwargs:
+            raise ValueError("LikelihoodEnsemble: member k draws its Fourier features with seed k; do not pass fourier_seed")
+        self.members = nn.ModuleList(
+            LikelihoodModel(state_dim, num_actions, obs_dim, fourier_seed=k, **member_kwargs) for k in range(int(members))
+        )
+        self.state_dim, self.num_actions, self.obs_dim = int(state_dim), int(num_actions), int(obs_dim)
+
+    @property
+    def check_input_values(self) -> bool:
+        return all(member.check_input_values for member in self.members)
+
+    @check_input_values.setter
+    def check_input_values(self, value: bool) -> None:
+        for member in self.members:
+            member.check_input_values = value
+
+    @property
+    def state_normalizer(self) -> FeatureNormalizer:
+        """The members' (shared) state statistics."""
+        return self.members[0].state_normalizer
+
+    def fit_normalization(self, *data) -> "LikelihoodEnsemble":
+        """Fit every member's statistics (:meth:`LikelihoodModel.fit_normalization`)."""
+        for member in self.members:
+            member.fit_normalization(*data)
+        return self
+
+    def forward(self, next_state, action, observation) -> torch.Tensor:
+        return torch.stack([member(next_state, action, observation) for member in self.members]).mean(0)
+
+    def grouped_logits(self, next_state, action, observation) -> torch.Tensor:
+        """The members' mean :meth:`LikelihoodModel.grouped_logits` ``[B, P]`` (unchecked).
+
+        The members run one after the other: on a CPU, stacking their weights into one
+        batched matmul per layer was slower (docs/voila.md, "Inference speed").
+
+        Examples:
+            >>> lik = LikelihoodEnsemble(state_dim=3, num_actions=2, obs_dim=4, members=3, hidden_dim=16)
+            >>> s, a, o = torch.randn(2, 5, 3), torch.tensor([0, 1]), torch.randn(2, 4)
+            >>> expanded = lik(s, a[:, None].expand(2, 5), o[:, None].expand(2, 5, 4))
+            >>> torch.allclose(lik.grouped_logits(s, a, o), expanded, atol=1e-5)
+            True
+        """
+        total = self.members[0].grouped_logits(next_state, action, observation)
+        for member in self.members[1:]:
+            total = total + member.grouped_logits(next_state, action, observation)
+        return total / len(self.members)
+
+    def pairwise_logits(self, next_state, action, observation) -> torch.Tensor:
+        """The members' mean :meth:`LikelihoodModel.pairwise_logits` ``[N, M]``."""
+        return torch.stack([member.pairwise_logits(next_state, action, observation) for member in self.members]).mean(0)
