@@ -28,8 +28,7 @@ import math
 import torch
 from tensordict import TensorDict
 
-#: Open ground to start from in each problem: away from walls and obstacles.
-OPEN_GROUND = {"legged_navigation": (-8.0, -4.0), "target_finding": (1.0, 1.8)}
+PROBLEMS = ("legged_navigation", "target_finding")
 
 
 def track(model, problem: str, decisions: int, rollouts: int, seed: int) -> list[dict]:
@@ -40,7 +39,7 @@ def track(model, problem: str, decisions: int, rollouts: int, seed: int) -> list
     n = num * rollouts
     generator = torch.Generator().manual_seed(seed)
     state = model.initial_belief(n, generator=generator)["state"]
-    x, y = OPEN_GROUND[problem]
+    x, y = model.open_ground
     xy = torch.tensor([[x, y]]).expand(n, 2).clone()
     heading = torch.zeros(n)
     for key, value in model.robot.initial_state(xy, heading).items():
@@ -94,7 +93,7 @@ def falls(model, problem: str, robots: int, decisions: int, seed: int) -> dict:
 
     generator = torch.Generator().manual_seed(seed)
     state = model.initial_belief(robots, generator=generator)["state"]
-    x, y = OPEN_GROUND[problem]
+    x, y = model.open_ground
     xy = torch.tensor([[x, y]]) + 0.3 * (2 * torch.rand(robots, 2, generator=generator) - 1)
     heading = math.pi * (2 * torch.rand(robots, generator=generator) - 1)
     for key, value in model.robot.initial_state(xy, heading).items():
@@ -120,7 +119,7 @@ def _option(text: str):
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--problem", default="legged_navigation", choices=sorted(OPEN_GROUND))
+    parser.add_argument("--problem", default="legged_navigation", choices=PROBLEMS)
     parser.add_argument("--robot", default="quadruped")
     parser.add_argument("--decisions", type=int, default=6)
     parser.add_argument("--rollouts", type=int, default=8)

@@ -178,6 +178,7 @@ class LeggedNavigation(RobotProblem):
     """
 
     world_bounds = (-HALF_SIZE, HALF_SIZE, -HALF_SIZE, HALF_SIZE)
+    open_ground = (-8.0, -4.0)
     #: The last rectangles of :meth:`scene_rectangles` that differ between states (the walls).
     num_movable_rectangles = 2
     #: Random-policy data start anywhere free, facing anywhere: from the task's start a

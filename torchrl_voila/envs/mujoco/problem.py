@@ -48,6 +48,10 @@ class RobotProblem(POMDPModel):
 
     #: ``(x_low, x_high, y_low, y_high)`` of the world's floor; states outside are refused.
     world_bounds: tuple[float, float, float, float]
+    #: ``(x, y)`` of open ground: at least 1 m from every obstacle, wall and box of any scene
+    #: and more than 1.5 m of it ahead along ``+x``, so robots starting there facing ``+x`` can
+    #: take a few decisions of any command without touching one (motion tables, tracking).
+    open_ground: tuple[float, float]
 
     def __init__(
         self,

@@ -192,9 +192,15 @@ class QuadrupedRobot(Robot):
     name = "quadruped"
     num_joints = 16
     timestep = 0.005
-    #: Its decisions land 0.1-0.3 m off the ideal arcs (half the radius: 20 % oracle success in
-    #: wall configuration 1, the whole radius: 70 %, 10 episodes).
-    oracle_clearance = 1.0
+    #: The oracle's settings for a walk that lands 0.1-0.3 m and up to 0.3 rad off its mean
+    #: motion per decision (docs/problems.md): the measured motion table and its spread (8
+    #: draws), three commands ahead (two see 0.6 m ahead at its pace), and a route that keeps
+    #: twice the radius of clearance where there is room (the whole radius: 75 % of 20
+    #: episodes of wall configuration 1 reached the goal, twice: 100 %).
+    oracle_clearance = 2.0
+    oracle_motion = "measured"
+    oracle_horizon = 3
+    oracle_samples = 8
 
     def __init__(self, radius: float, camera_height: float, sensor_height: float, camera_fovy: float = 90.0, *,
                  gait: str = "walk", gait_period: float = 0.25, stance_lift: float | None = None,

@@ -63,6 +63,13 @@ class Robot(abc.ABC):
     #: The oracle's default clearance beyond the footprint, as a fraction of the radius: room
     #: for how far a decision lands off the command's ideal arc.
     oracle_clearance: float = 0.5
+    #: How the oracle's lookahead predicts a decision (:func:`~torchrl_voila.envs.mujoco.oracle.motion_table`):
+    #: ``"ideal"`` (the commands' arcs) or ``"measured"`` (a simulated table of each command's motion).
+    oracle_motion: str = "ideal"
+    #: Commands the oracle looks ahead, and how many draws of the motion table's spread it
+    #: predicts each sequence for (1: the mean only).
+    oracle_horizon: int = 2
+    oracle_samples: int = 1
 
     def __init__(self, radius: float, camera_height: float, sensor_height: float, camera_fovy: float = 90.0) -> None:
         if not radius > 0:

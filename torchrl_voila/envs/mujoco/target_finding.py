@@ -97,6 +97,7 @@ class TargetFinding(RobotProblem):
     """
 
     world_bounds = (0.0, ROOM[0], 0.0, ROOM[1])
+    open_ground = (1.0, 1.8)
     #: The last rectangles of :meth:`scene_rectangles` that differ between states (the boxes).
     num_movable_rectangles = 2
     #: The oracle's widest default clearance (m): at 0.25 the inflated boxes and walls close the
