@@ -19,24 +19,35 @@ width 128 x 3 layers, 32 Fourier features, a 3-member likelihood ensemble), untr
 share of rejuvenation moves does not change the work). Reports the median wall and CPU
 (``time.process_time``) seconds per update and the ratio.
 
+With ``FROZEN=DIR`` it times the package in ``DIR`` instead of the installed one (``git archive
+REV torchrl_voila | tar -x -C DIR``): on a revision from before the model had its own
+proposal, its ``fused`` row is that revision's filter update, to compare across commits.
+
     python benchmarks/filter_update.py                        # 20,000 particles, 1 thread
     python benchmarks/filter_update.py --particles 5000 20000 --run runs/fp --json filter.json
+    FROZEN=/tmp/before python benchmarks/filter_update.py     # another revision's package
 """
 from __future__ import annotations
 
 import argparse
 import os
 import statistics
+import sys
 import time
 
-import torch
+if os.environ.get("FROZEN"):  # before anything imports the installed (editable) package
+    sys.meta_path[:] = [finder for finder in sys.meta_path if "editable" not in type(finder).__module__
+                        and "_EditableFinder" not in type(finder).__name__]
+    sys.path.insert(0, os.environ["FROZEN"])
 
-from torchrl_voila.envs.learned import LearnedPOMDPModel
-from torchrl_voila.envs.model import POMDPModel
-from torchrl_voila.envs.problems.floor_positioning import FloorPositioning
-from torchrl_voila.io.atomic import atomic_write_json
-from torchrl_voila.modules import ParticleFilter
-from torchrl_voila.trainers.config import TrainingConfig, build_networks
+import torch  # noqa: E402
+
+from torchrl_voila.envs.learned import LearnedPOMDPModel  # noqa: E402
+from torchrl_voila.envs.model import POMDPModel  # noqa: E402
+from torchrl_voila.envs.problems.floor_positioning import FloorPositioning  # noqa: E402
+from torchrl_voila.io.atomic import atomic_write_json  # noqa: E402
+from torchrl_voila.modules import ParticleFilter  # noqa: E402
+from torchrl_voila.trainers.config import TrainingConfig, build_networks  # noqa: E402
 
 
 class _MembersOneByOne(torch.nn.Module):
@@ -124,6 +135,9 @@ def main(argv=None) -> int:
         for name, (wall, cpu) in result.items():
             rows.append(dict(particles=p, path=name, wall_s=wall, cpu_s=cpu,
                              ratio_cpu=result["bootstrap"][1] / cpu))
+    import torchrl_voila
+
+    print(f"package {os.path.dirname(torchrl_voila.__file__)}")
     print(f"learned FloorPositioning ({'untrained defaults' if args.run is None else args.run}), "
           f"CPU threads {torch.get_num_threads()}, load average {os.getloadavg()[0]:.2f}")
     print(f"{'particles':>10} {'path':<10}{'wall s':>9}{'CPU s':>9}{'speed-up (CPU)':>16}")
