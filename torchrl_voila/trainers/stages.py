@@ -178,7 +178,10 @@ def train_stage(
         )
     buffer = data.replay_buffer(batch_size * (len(losses) if split_batch else 1), sample_rng, sampler)
     parameters = [p for net in trained.values() for p in net.parameters()]
-    optimizer = torch.optim.Adam(parameters, lr=config.learning_rate)
+    # fused: one kernel for every parameter's update (the per-tensor loop of the default was
+    # about a tenth of a small network's CPU step); a checkpoint of either kind loads into it
+    optimizer = torch.optim.Adam(parameters, lr=config.learning_rate,
+                                 fused=all(p.device.type in ("cpu", "cuda") for p in parameters))
     generators = {"sampler": sample_rng, "loss": loss_rng}
 
     step, wall_time, metrics, history = 0, 0.0, {}, []
