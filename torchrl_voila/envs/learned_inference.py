@@ -65,7 +65,8 @@ class LearnedInference:
     def _observation_log_prob(self, next_state, action, observation):
         """``beta * l(s', a, o)``: an unnormalised, tempered log-likelihood (relative weights).
 
-        Why tempered: the learned ``l`` errs by a few tenths of a nat where the real sensor
+        Why tempered (docs/voila.md, "A tempered likelihood"): the learned ``l`` errs by a
+        few tenths of a nat where the real sensor
         cannot tell two states apart (FloorPositioning's mirrored floors), and along a path
         the errors of neighbouring positions share a sign, so a filter that multiplies them
         step after step grows sure of one floor where the exact posterior stays at 0.5. The
@@ -90,13 +91,12 @@ class LearnedInference:
         A gross-error test against the observation generator, in the spirit of approximate
         Bayesian computation: a state is implausible if what ``f_Z`` predicts there (its
         central sample, ``omega = 0``) is far from what was observed. Why it is needed: the
-        contrastive ``l`` is smooth over centimetres, so it cannot tell the two sides of a
-        thin wall apart (FloorPositioning: 0.5 nats between a state just above the middle
-        wall and one 2 cm below it, where the readings differ by 0.48 m and the exact
-        likelihood by 5,000 nats), while ``f_Z``, trained to regress the readings, does
-        predict the jump. ``f_Z`` is not precise enough to *be* the likelihood (between the
-        mirrored floors its errors would cost 17 nats on average, against 0.4 for ``l``), so
-        it only vetoes: within ``tol`` standard deviations it costs nothing and ``l`` alone
+        contrastive ``l`` is smooth over centimetres, so it hardly tells the two sides of a
+        thin wall apart where the exact likelihood differs by thousands of nats, while
+        ``f_Z``, trained to regress the readings, does predict the jump. ``f_Z`` is not
+        precise enough to *be* the likelihood (where the sensor cannot tell states apart its
+        errors cost far more than ``l``'s; docs/results.md, "Walls and the filter"), so it
+        only vetoes: within ``tol`` standard deviations it costs nothing and ``l`` alone
         ranks the states; the penalty grows linearly to ``observation_check_penalty`` at
         ``2 * tol``. ``tol = observation_check``; ``std_k`` the training data's, from the
         networks' normalisers (ones if they have none).
@@ -141,7 +141,8 @@ class LearnedInference:
         under the current observation (``l`` tempered, as in :meth:`_observation_log_prob`),
         so the cloud spreads only where the observation allows.
         A proposal the task calls terminal (``reward_and_termination(s, a, s*)``) is refused:
-        the real episode has not ended.
+        the real episode has not ended. ``log_likelihood`` ``[B, P]`` is the tempered ``l`` of
+        the current particles when the caller has it (``None``: computed here).
         """
         if self.rejuvenation_scale == 0.0:
             return belief
