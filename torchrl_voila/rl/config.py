@@ -1,8 +1,8 @@
 """Hyperparameters of recurrent discrete SAC (the paper's RL baseline), as one dataclass.
 
 The VOiLA paper uses the official recurrent-SAC code (Ni et al., 2022) and states none of its
-hyperparameters. These defaults are a starting point; the Tiger settings that reach 88 % of
-the optimum are in docs/rl.md ("Tiger") and in the slow test of tests/test_rsac.py.
+hyperparameters. These defaults are a starting point; the Tiger settings that reach 87 % of
+the optimum are in docs/rl.md ("Tiger") and in the long test of tests/test_rsac.py.
 """
 from __future__ import annotations
 

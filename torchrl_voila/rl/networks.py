@@ -80,7 +80,8 @@ class InputFeatures(nn.Module):
             self.num_observations = int(observation_spec.space.n)
             self.observation_dim = self.num_observations
         elif self.kind == "image":
-            # No trained VOiLA autoencoder is assumed: a small CNN learned end to end with each network.
+            # Without VOiLA's frozen encoder (train_rsac(encoder=...) makes frames latent vectors first),
+            # a small CNN learned end to end with each network.
             self.encoder = ImageEncoder(self.event_shape, image_latent_dim, channels=(16, 32))
             self.observation_dim = image_latent_dim
         else:
