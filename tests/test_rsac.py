@@ -337,3 +337,47 @@ def test_recurrent_sac_learns_tiger_to_within_twenty_percent_of_the_optimum(tmp_
     final = summary["final"]
     assert final["episodes"] == 20_000 and final["mean_steps"] == 100  # the project's Tiger: 100-step episodes
     assert final["mean_return"] >= 0.80 * optimum, (final, optimum)
+
+
+@pytest.mark.slow  # a VOiLA autoencoder stage, then recurrent SAC through it: about 4 s idle, 8 s loaded
+def test_image_observations_can_go_through_voilas_frozen_encoder_transform(tmp_path):
+    """--encoder: the networks read the frozen encoder's latent; the run keeps the encoder for the bench."""
+    from torchrl_voila.data import collect_transitions
+    from torchrl_voila.modules import ImageEncoder
+    from torchrl_voila.rl.encoder import load_encoder
+    from torchrl_voila.trainers.training import TrainingConfig, train_voila
+
+    legged = {"image_size": 8, "max_episode_steps": 6}
+    collect_transitions("legged_navigation", 32, tmp_path / "data", problem_kwargs=legged, envs_per_worker=8,
+                        frames_per_batch=16, progress=False, verbose=False)
+    voila = TrainingConfig(autoencoder_steps=2, autoencoder_batch_size=8, latent_dim=4, autoencoder_channels=(4,),
+                           checkpoint_every=2, log_every=1)
+    train_voila(tmp_path / "data", tmp_path / "voila", stage="autoencoder", config=voila, progress=False,
+                verbose=False, logger="none")
+    encoder = load_encoder(tmp_path / "voila", image_shape=(3, 8, 8))  # only the autoencoder stage ran: its checkpoint
+    assert isinstance(encoder, ImageEncoder) and encoder.latent_dim == 4
+    assert not any(p.requires_grad for p in encoder.parameters())
+    frozen = {k: v.clone() for k, v in encoder.state_dict().items()}
+    config = RSACConfig(hidden_dim=8, mlp_cells=8, num_envs=2, frames_per_batch=8, slice_len=4, batch_size=8,
+                        learning_starts=8, updates_per_frame=0.25, eval_every=16, eval_episodes=2)
+    run = tmp_path / "rsac"
+    summary = train_rsac("legged_navigation", run, frames=16, problem_kwargs=legged, config=config, progress=False,
+                         verbose=False, logger="none", encoder=tmp_path / "voila")
+    assert summary["updates"] == 4
+    state = torch.load(run / "checkpoints" / "rsac.pt", weights_only=True)["state"]
+    assert state["encoder"]["source"] == str(tmp_path / "voila")
+    for key, value in frozen.items():  # trained through, never trained
+        assert torch.equal(state["encoder"]["weights"][key], value), key
+    # the actor's input is the 4-d latent plus the previous action's one-hot, not a CNN of its own
+    assert state["actor"]["module.0.module.1.lstm.weight_ih_l0"].shape[1] == 4 + make_model(
+        "legged_navigation", **legged).num_actions + 1
+    results = evaluate("legged_navigation", "rsac", planner_kwargs={"run": str(run)}, problem_kwargs=legged,
+                       episodes=2, progress=False)
+    assert [r.num_steps for r in results] == [6, 6]
+    with pytest.raises(RunMismatchError, match="image encoder"):
+        train_rsac("legged_navigation", run, frames=24, problem_kwargs=legged, config=config, progress=False,
+                   verbose=False, logger="none", encoder=ImageEncoder((3, 8, 8), 4, channels=(4,)))
+    with pytest.raises(CheckpointError, match="holds no image encoder"):
+        load_encoder(tmp_path / "data", image_shape=(3, 8, 8))
+    with pytest.raises(ValueError, match="needs the problem's image_shape"):
+        load_encoder(tmp_path / "voila")
