@@ -100,8 +100,9 @@ class TargetFinding(RobotProblem):
     open_ground = (1.0, 1.8)
     #: The last rectangles of :meth:`scene_rectangles` that differ between states (the boxes).
     num_movable_rectangles = 2
-    #: The oracle's widest default clearance (m): at 0.25 the inflated boxes and walls close the
-    #: grid's way to the target from 6 of 8 starts.
+    #: The oracle's widest default clearance (m): the ways to the target pass 0.6-1.0 m gaps (the
+    #: old inflated grid closed them from 6 of 8 starts at 0.25); on the costmap route the
+    #: quadruped's oracle reached the target in 9, 10 and 10 of 20 episodes at 0.25, 0.5 and 0.125.
     oracle_max_clearance = 0.125
     #: Random-policy data start anywhere free in the room, facing anywhere.
     exploration_kwargs = {"start_region": (0.3, 4.6, 0.3, 3.3), "initial_yaw_range": (-math.pi, math.pi)}
