@@ -43,7 +43,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         ("hidden_dim", int), ("num_layers", int), ("num_ode_steps", int),
                         ("distill_noise_draws", int), ("checkpoint_every", int), ("log_every", int),
                         ("seed", int), ("autoencoder_batch_size", int), ("latent_dim", int),
-                        ("autoencoder_channels", str)):
+                        ("autoencoder_channels", str), ("observation_model", str)):
         default = getattr(defaults, field)
         shown = ",".join(map(str, default)) if isinstance(default, tuple) else default  # channels: "32,64,128"
         parser.add_argument("--" + field.replace("_", "-"), type=kind, default=None, help=f"default {shown}")

@@ -66,7 +66,8 @@ _KIND = "learned_model"
 
 #: The only classes a saved model's networks may be built from (looked up in
 #: :data:`NETWORK_PACKAGE` by name, never imported from a path the file names).
-NETWORK_CLASSES = ("Generator", "Denoiser", "LikelihoodModel", "LikelihoodEnsemble", "ImageEncoder")
+NETWORK_CLASSES = ("Generator", "Denoiser", "LikelihoodModel", "LikelihoodEnsemble", "ImageEncoder",
+                   "ObservationClassifier")
 NETWORK_PACKAGE = "torchrl_voila.modules"
 
 
@@ -477,6 +478,8 @@ class LearnedPOMDPModel(LearnedInference, POMDPModel):
     ) -> "LearnedPOMDPModel":
         """Restore a model saved by :meth:`save`.
 
+        A file of a model of discrete observations gives a
+        :class:`~torchrl_voila.envs.learned_discrete.LearnedDiscreteObservationModel`.
         ``task_model`` defaults to the problem recorded in the file (``make_model(name, **kwargs)``).
         ``inference_options`` (any of :data:`INFERENCE_OPTIONS`; ``None`` keeps the file's value)
         override the saved ones; a file older than an option gets the constructor's default.
@@ -505,7 +508,11 @@ class LearnedPOMDPModel(LearnedInference, POMDPModel):
             task_model = task_model.to(device)
         networks, kwargs = {}, {}
         saved = state.get("networks") if isinstance(state.get("networks"), dict) else {}
-        for name in _NETWORKS + ((_ENCODER,) if _ENCODER in saved else ()):
+        # A model of discrete observations (LearnedDiscreteObservationModel) saves one classifier
+        # as its observation sampler and likelihood; the file says which kind it holds.
+        categorical = state.get("observation_model") == "categorical"
+        names = ("transition_generator", "likelihood") if categorical else _NETWORKS
+        for name in names + ((_ENCODER,) if _ENCODER in saved else ()):
             networks[name], kwargs[name] = _rebuild_network(saved, name, f"{path}: network {name!r}")
         # Inference options: the caller's, else the file's; a file older than an option gets the
         # constructor's default (one place for it).
@@ -515,9 +522,16 @@ class LearnedPOMDPModel(LearnedInference, POMDPModel):
             if not isinstance(value, (int, float)):
                 raise CheckpointError(f"{path}: {name} must be a number, got {type(value).__name__}")
         options.update({name: value for name, value in inference_options.items() if value is not None})
-        model = cls(task_model, **networks, network_kwargs=kwargs, problem=problem,
-                    transition_residual=residual, **options,
-                    device=device, seed=seed)
+        if categorical:
+            from torchrl_voila.envs.learned_discrete import LearnedDiscreteObservationModel
+
+            model = LearnedDiscreteObservationModel(
+                task_model, networks["transition_generator"], networks["likelihood"], network_kwargs=kwargs,
+                problem=problem, transition_residual=residual, **options, device=device, seed=seed)
+        else:
+            model = cls(task_model, **networks, network_kwargs=kwargs, problem=problem,
+                        transition_residual=residual, **options,
+                        device=device, seed=seed)
         transition_dim = state.get("transition_dim", state["state_dim"])  # older files learned every leaf
         if (model.state_codec.dim, model.target_codec.dim, model.observation_codec.dim) != (
                 state["state_dim"], transition_dim, state["observation_dim"]):

@@ -5,15 +5,26 @@ import dataclasses
 import hashlib
 import json
 
-__all__ = ["STAGES", "IMAGE_STAGE", "STAGE_NETWORKS", "ARCHITECTURE_FIELDS", "STAGE_FIELDS", "TrainingConfig",
-           "build_autoencoder", "build_networks", "stage_config", "stages_for"]
+__all__ = ["STAGES", "IMAGE_STAGE", "STAGE_NETWORKS", "ARCHITECTURE_FIELDS", "STAGE_FIELDS", "OBSERVATION_MODELS",
+           "MAX_CATEGORICAL_KEYS", "TrainingConfig", "build_autoencoder", "build_networks", "observation_keys_for",
+           "stage_config", "stages_for"]
 
 #: The stages of every problem, in order.
 STAGES = ("diffusion", "distill", "likelihood")
 #: The stage run first when the observation is an image (``uint8 [C, H, W]``): the other
 #: stages then learn in its latent (:func:`stages_for`).
 IMAGE_STAGE = "autoencoder"
-#: Networks trained by each stage.
+#: ``TrainingConfig.observation_model`` values: ``"categorical"`` learns one softmax over a task's
+#: observation ids (sampler and likelihood at once, :class:`~torchrl_voila.modules.ObservationClassifier`,
+#: trained in the likelihood stage: VOPP then branches on the ids exactly); ``"continuous"`` the
+#: observation diffusion model, its distilled generator and the contrastive likelihood;
+#: ``"auto"`` picks categorical where the task names its observations by ids (at most
+#: :data:`MAX_CATEGORICAL_KEYS` of them, not images).
+OBSERVATION_MODELS = ("auto", "categorical", "continuous")
+#: the largest id space a categorical observation model is built for (a softmax of that width)
+MAX_CATEGORICAL_KEYS = 4096
+#: Networks trained by each stage (a categorical observation model has no observation
+#: denoiser or generator: the stages train the networks of this list that the run has).
 STAGE_NETWORKS = {
     "autoencoder": ("autoencoder",),
     "diffusion": ("transition_denoiser", "observation_denoiser"),
@@ -24,7 +35,7 @@ STAGE_NETWORKS = {
 ARCHITECTURE_FIELDS = (
     "hidden_dim", "num_layers", "seed", "num_ode_steps", "distill_noise_draws", "transition_residual",
     "likelihood_fourier_features", "likelihood_fourier_scale", "likelihood_ensemble", "sampler_fourier_features",
-    "sampler_fourier_scale", "generator_hidden_dim",
+    "sampler_fourier_scale", "generator_hidden_dim", "observation_model",
 )
 _OPTIMISATION = ("seed", "hidden_dim", "num_layers", "learning_rate", "lr_schedule", "lr_final_fraction", "grad_clip")
 _SAMPLER = ("batch_size", "transition_residual", "sampler_fourier_features", "sampler_fourier_scale")
@@ -72,6 +83,8 @@ class TrainingConfig:
     likelihood_cluster_size: int = 8
     #: candidates the clusters are picked from
     likelihood_neighbour_pool: int = 4096
+    #: how observations are learned (:data:`OBSERVATION_MODELS`; the run records what ``"auto"`` chose)
+    observation_model: str = "auto"
     #: random Fourier features of the likelihood's standardised inputs (0: raw inputs), and the
     #: standard deviation of their frequencies (cycles per standard deviation of the input)
     likelihood_fourier_features: int = 32
@@ -148,6 +161,8 @@ class TrainingConfig:
                 raise ValueError(f"{field} must be positive, got {getattr(self, field)}")
         if self.generator_hidden_dim is not None and int(self.generator_hidden_dim) < 1:
             raise ValueError(f"generator_hidden_dim must be >= 1 or None, got {self.generator_hidden_dim}")
+        if self.observation_model not in OBSERVATION_MODELS:
+            raise ValueError(f"observation_model must be one of {OBSERVATION_MODELS}, got {self.observation_model!r}")
         if self.lr_schedule not in ("cosine", "constant"):
             raise ValueError(f"lr_schedule must be 'cosine' or 'constant', got {self.lr_schedule!r}")
         if not 0.0 <= self.lr_final_fraction <= 1.0:
@@ -166,6 +181,9 @@ def stage_config(config: TrainingConfig, stage: str) -> tuple[dict, str]:
         True
     """
     fields = {name: getattr(config, name) for name in STAGE_FIELDS[stage]}
+    if stage in STAGES and config.observation_model == "categorical":
+        # recorded only when it is not the model every earlier run trained (their checkpoints stay valid)
+        fields["observation_model"] = "categorical"
     return fields, hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()
 
 
@@ -185,6 +203,35 @@ def stages_for(observation_spec) -> tuple[str, ...]:
     return ((IMAGE_STAGE,) if image_shape_of(observation_spec) is not None else ()) + STAGES
 
 
+def observation_keys_for(task_model, config: TrainingConfig) -> int | None:
+    """The number of observation ids a categorical observation model of ``task_model`` has
+    (``None``: the observations are learned as continuous), per ``config.observation_model``.
+
+    Examples:
+        >>> from torchrl_voila.envs import make_model
+        >>> observation_keys_for(make_model("tiger"), TrainingConfig())
+        2
+        >>> observation_keys_for(make_model("tiger"), TrainingConfig(observation_model="continuous")) is None
+        True
+        >>> observation_keys_for(make_model("floor_positioning"), TrainingConfig()) is None
+        True
+    """
+    from torchrl_voila.modules.autoencoder import image_shape_of
+
+    choice = config.observation_model
+    if choice == "continuous":
+        return None
+    keys = task_model.num_observation_keys if task_model.has_discrete_observations else None
+    usable = keys is not None and keys <= MAX_CATEGORICAL_KEYS and image_shape_of(task_model.observation_spec) is None
+    if choice == "categorical" and not usable:
+        raise ValueError(
+            f"observation_model='categorical' needs a task whose observations are ids (observation_key, at most "
+            f"{MAX_CATEGORICAL_KEYS} of them, not images); {task_model.name} has "
+            f"{'no observation ids' if keys is None else f'{keys} ids'}"
+        )
+    return int(keys) if usable else None
+
+
 # ---------------------------------------------------------------------------- networks
 def build_autoencoder(image_shape, config: TrainingConfig):
     """``(ImageAutoencoder, its encoder's constructor kwargs)`` for images of ``image_shape``."""
@@ -195,11 +242,14 @@ def build_autoencoder(image_shape, config: TrainingConfig):
 
 
 def build_networks(state_dim: int, observation_dim: int, num_actions: int, config: TrainingConfig,
-                   transition_dim: int | None = None) -> dict:
+                   transition_dim: int | None = None, num_observation_keys: int | None = None) -> dict:
     """``{name: (network, constructor kwargs)}`` of the five VOiLA networks (untrained).
 
     ``state_dim`` is the networks' state input, ``transition_dim`` the part of it the
-    transition samples (the dynamic leaves; default: all of it).
+    transition samples (the dynamic leaves; default: all of it). With ``num_observation_keys``
+    (a categorical observation model, :func:`observation_keys_for`) there are three: the
+    transition's denoiser and generator, and an
+    :class:`~torchrl_voila.modules.ObservationClassifier` as the ``"likelihood"``.
     """
     transition_dim = state_dim if transition_dim is None else int(transition_dim)
     from torchrl_voila.modules.networks import Denoiser, Generator, LikelihoodEnsemble, LikelihoodModel
@@ -219,7 +269,14 @@ def build_networks(state_dim: int, observation_dim: int, num_actions: int, confi
                                              fourier_features=config.likelihood_fourier_features,
                                              fourier_scale=config.likelihood_fourier_scale)),
     }
-    if config.likelihood_ensemble > 1:
+    if num_observation_keys is not None:
+        from torchrl_voila.modules.observation_classifier import ObservationClassifier
+
+        del specs["observation_denoiser"], specs["observation_generator"]
+        specs["likelihood"] = (ObservationClassifier, dict(
+            state_dim=state_dim, num_keys=int(num_observation_keys), obs_dim=observation_dim,
+            fourier_features=config.likelihood_fourier_features, fourier_scale=config.likelihood_fourier_scale))
+    elif config.likelihood_ensemble > 1:
         cls, kwargs = specs["likelihood"]
         specs["likelihood"] = (LikelihoodEnsemble, dict(kwargs, members=config.likelihood_ensemble))
     out = {}

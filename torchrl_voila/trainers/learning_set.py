@@ -135,8 +135,10 @@ def transition_tuples(
     ``rows`` holds ``state``, ``action``, ``("next", "state")`` and ``("next", "observation")``
     (other leaves are left out, unread). Encoded rows hold ``state``, ``action``,
     ``next_state``, ``observation`` and ``transition_target``: ``next - state`` of the
-    ``target_codec`` leaves when ``residual``, else their next value. A sampler reading
-    ``"observation"`` finds it as ``("next", "observation")``, encoded by ``observation_codec``.
+    ``target_codec`` leaves when ``residual``, else their next value. Rows that also hold
+    ``("next", "observation_key")`` (the task's observation ids, for a categorical observation
+    model) pass it on as ``observation_key``. A sampler reading ``"observation"`` finds it as
+    ``("next", "observation")``, encoded by ``observation_codec``.
 
     Examples:
         >>> from torchrl_voila.data import collect_transitions, load_transitions, state_codecs
@@ -155,6 +157,7 @@ def transition_tuples(
         True
     """
     keys = ("state", "action", ("next", "state"), ("next", "observation"))
+    with_ids = ("next", "observation_key") in rows.keys(include_nested=True)
     absent = [key for key in keys if key not in rows.keys(include_nested=True)]
     if absent:
         raise KeyError(f"transition_tuples: the rows have no {absent}; they hold {sorted(map(str, rows.keys(True, True)))}")
@@ -163,7 +166,10 @@ def transition_tuples(
         tuples = flatten_transitions(batch, state_codec, observation_codec, target_codec=target_codec)
         target, now = tuples.pop("next_target"), tuples.pop("state_target")
         tuples["transition_target"] = target - now if residual else target
+        if with_ids:
+            tuples["observation_key"] = batch.get(("next", "observation_key")).reshape(batch.batch_size).long()
         return tuples
 
+    keys = keys + ((("next", "observation_key"),) if with_ids else ())
     return LearningSet(rows.select(*keys), encode, device=device,
                        sources={"observation": (("next", "observation"), observation_codec.encode)})

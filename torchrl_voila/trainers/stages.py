@@ -63,13 +63,22 @@ def _stage_seed(config: TrainingConfig, stage: str, purpose: int) -> int:
 
 # ---------------------------------------------------------------------------- one stage
 def _stage_losses(stage: str, nets: dict, teachers: dict, config: TrainingConfig, loss_rng: torch.Generator):
-    from torchrl_voila.objectives import AutoencoderLoss, ContrastiveLikelihoodLoss, DiffusionLoss, DistillationLoss
+    from torchrl_voila.objectives import (
+        AutoencoderLoss,
+        ContrastiveLikelihoodLoss,
+        DiffusionLoss,
+        DistillationLoss,
+        ObservationClassifierLoss,
+    )
 
+    continuous = "observation_denoiser" in nets  # else a categorical observation model (no denoiser)
     if stage == IMAGE_STAGE:
         return {"autoencoder": AutoencoderLoss(nets["autoencoder"])}  # reads "image"
     if stage == "diffusion":
         transition = DiffusionLoss(nets["transition_denoiser"], generator=loss_rng)
         transition.set_keys(sample="transition_target", cond="state", action="action")
+        if not continuous:
+            return {"transition": transition}
         observation = DiffusionLoss(nets["observation_denoiser"], generator=loss_rng)
         observation.set_keys(sample="observation", cond="next_state", action="action")
         return {"transition": transition, "observation": observation}
@@ -78,6 +87,8 @@ def _stage_losses(stage: str, nets: dict, teachers: dict, config: TrainingConfig
             nets["transition_generator"], teachers["transition_denoiser"], config.num_ode_steps, noise_generator=loss_rng
         )
         transition.set_keys(cond="state", action="action", noise="transition_noise", teacher_sample="transition_teacher")
+        if not continuous:
+            return {"transition": transition}
         observation = DistillationLoss(
             nets["observation_generator"], teachers["observation_denoiser"], config.num_ode_steps, noise_generator=loss_rng
         )
@@ -85,6 +96,8 @@ def _stage_losses(stage: str, nets: dict, teachers: dict, config: TrainingConfig
             cond="next_state", action="action", noise="observation_noise", teacher_sample="observation_teacher"
         )
         return {"transition": transition, "observation": observation}
+    if not continuous:  # the classifier is the likelihood (and the observation sampler)
+        return {"observation": ObservationClassifierLoss(nets["likelihood"])}
     members = getattr(nets["likelihood"], "members", None)
     models = {"likelihood": nets["likelihood"]} if members is None else {
         f"likelihood{k}": member for k, member in enumerate(members)
@@ -153,7 +166,8 @@ def train_stage(
     device = torch.device(config.device)
     data = _learning_set(data)
     total_steps = config.steps(stage)
-    trained = {name: nets[name] for name in STAGE_NETWORKS[stage]}
+    trained = {name: nets[name] for name in STAGE_NETWORKS[stage] if name in nets}
+    categorical = "observation_denoiser" not in nets
     for net in trained.values():
         net.train()
     # the sampler draws row indices of the (CPU) storage; encoded minibatches go to the device
@@ -166,11 +180,13 @@ def train_stage(
     precompute_time = time.perf_counter() - precompute_start
     batch_size = {"likelihood": config.likelihood_batch_size, IMAGE_STAGE: config.autoencoder_batch_size}.get(
         stage, config.batch_size)
+    if categorical and stage == "likelihood":  # a classifier: no in-batch negatives, no clusters
+        batch_size = config.batch_size
     # The members of a likelihood ensemble each get their own minibatch (that is what keeps
     # their errors apart): one draw of len(losses) batches, split in order (whole clusters).
     split_batch = stage == "likelihood" and len(losses) > 1
     sampler = None  # RandomSampler
-    if stage == "likelihood":  # its cluster_size=1 samples uniformly too
+    if stage == "likelihood" and not categorical:  # its cluster_size=1 samples uniformly too
         key, features = data.source("observation")  # neighbours in the encoded observation
         sampler = NeighbourhoodSampler(
             key, cluster_size=config.likelihood_cluster_size, pool_size=config.likelihood_neighbour_pool,
@@ -263,7 +279,7 @@ def train_stage(
     session_time = time.perf_counter() - session_start
     for net in trained.values():
         net.eval()
-    if stage == "likelihood" and step > start_step:
+    if stage == "likelihood" and step > start_step and not categorical:  # a classifier reports its accuracy
         spread = likelihood_spread(nets["likelihood"], data)
         if spread < 1e-4:
             warnings.warn(
@@ -337,7 +353,7 @@ def _load_weights(net: torch.nn.Module, checkpoint: dict, name: str, stage: str)
 
 
 def restore_networks(nets: dict, checkpoint: dict, stage: str) -> None:
-    for name in STAGE_NETWORKS[stage]:
+    for name in (name for name in STAGE_NETWORKS[stage] if name in nets):
         _load_weights(nets[name], checkpoint, name, stage)
         nets[name].eval()
 
@@ -348,12 +364,16 @@ def fit_normalization(nets: dict, data: TensorDict | LearningSet, stage: str) ->
         return
     if stage == "distill":  # the student works in its teacher's standardised space
         nets["transition_generator"].copy_normalization(nets["transition_denoiser"])
-        nets["observation_generator"].copy_normalization(nets["observation_denoiser"])
+        if "observation_generator" in nets:
+            nets["observation_generator"].copy_normalization(nets["observation_denoiser"])
         return
     if stage == "diffusion":
         stats = _learning_set(data).moments(["transition_target", "state", "observation", "next_state"])
         nets["transition_denoiser"].fit_normalization(stats["transition_target"], stats["state"])
-        nets["observation_denoiser"].fit_normalization(stats["observation"], stats["next_state"])
+        if "observation_denoiser" in nets:
+            nets["observation_denoiser"].fit_normalization(stats["observation"], stats["next_state"])
+    elif "observation_denoiser" not in nets:  # the categorical observation model reads s' only
+        nets["likelihood"].fit_normalization(_learning_set(data).moments(["next_state"])["next_state"])
     else:
         stats = _learning_set(data).moments(["next_state", "observation"])
         nets["likelihood"].fit_normalization(stats["next_state"], stats["observation"])

@@ -59,6 +59,7 @@ from tensordict import TensorDict
 from torchrl_voila.data.codec import SpecCodec, state_codecs
 from torchrl_voila.data.collection import load_transitions, read_manifest
 from torchrl_voila.envs.learned import LearnedPOMDPModel, latent_observation_spec
+from torchrl_voila.envs.learned_discrete import LearnedDiscreteObservationModel
 from torchrl_voila.envs.registry import make_model
 from torchrl_voila.io.atomic import atomic_write_json
 from torchrl_voila.io.fileformat import state_checksum
@@ -71,11 +72,12 @@ from torchrl_voila.trainers.config import (
     TrainingConfig,
     build_autoencoder,
     build_networks,
+    observation_keys_for,
     stage_config,
     stages_for,
 )
 from torchrl_voila.trainers.curves import plot_training_curves
-from torchrl_voila.trainers.learning_set import transition_tuples
+from torchrl_voila.trainers.learning_set import CHUNK_ROWS, transition_tuples
 from torchrl_voila.trainers.stages import TrainingDivergedError, fit_normalization, restore_networks, train_stage
 
 __all__ = ["STAGES", "STAGE_NETWORKS", "ProvenanceError", "TrainingConfig", "TrainingDivergedError", "build_networks",
@@ -273,6 +275,10 @@ def train_voila(
 
 def _train_locked(data_dir, run, manifest, stage, config, resume, progress, verbose, logger, force, on_step):
     loggers = _make_loggers(run.dir, logger)  # an unusable logger fails before any work
+    task_model = make_model(manifest["problem"], **manifest["problem_kwargs"])
+    # The run records the observation model "auto" chose for this task, not "auto".
+    categorical = observation_keys_for(task_model, config) is not None
+    config = dataclasses.replace(config, observation_model="categorical" if categorical else "continuous")
     record = {
         "data_dir": str(data_dir.resolve()),
         "problem": manifest["problem"],
@@ -283,8 +289,6 @@ def _train_locked(data_dir, run, manifest, stage, config, resume, progress, verb
         "data_checksum": manifest["checksum"],
         "config": dataclasses.asdict(config),
     }
-
-    task_model = make_model(manifest["problem"], **manifest["problem_kwargs"])
     # Late in training, tiny gradients and Adam moments turn denormal, which made CPU training
     # up to 5x slower (measured on the likelihood stage); flushing them to zero changes nothing
     # that matters. torch has no getter for the flag, so it is restored to torch's default (off).
@@ -356,11 +360,8 @@ def _run_stages(data_dir, run, manifest, task_model, stage, config, resume, prog
                     "run --stage diffusion (or all) first"
                 )
             restore_networks(nets, teacher_ckpt, "diffusion")
-            teachers = {
-                "transition_denoiser": nets["transition_denoiser"].requires_grad_(False),
-                "observation_denoiser": nets["observation_denoiser"].requires_grad_(False),
-                "step": teacher_ckpt["step"],
-            }
+            teachers = {name: nets[name].requires_grad_(False) for name in STAGE_NETWORKS["diffusion"] if name in nets}
+            teachers["step"] = teacher_ckpt["step"]
         removed = run.invalidate_below(name, stages)  # made from the networks about to change
         if removed and verbose:
             print(f"stage {name}: removed the {', '.join(removed)} checkpoint made from its old networks")
@@ -406,17 +407,33 @@ def _run_stages(data_dir, run, manifest, task_model, stage, config, resume, prog
     # read-only mappings, and for images the latents): no encoded copy of the data set is made.
     rows = TensorDict({"state": raw["state"], "action": raw["action"],
                        "next": {"state": raw["next", "state"], "observation": observations}}, batch_size=raw.batch_size)
+    num_keys = observation_keys_for(task_model, config)
+    if num_keys is not None:
+        # A categorical observation model learns the task's ids of the observations (sampler and
+        # likelihood in one) and keeps which observation each id stands for (its vocabulary).
+        rows.set(("next", "observation_key"), _observation_ids(task_model, observations))
     data = transition_tuples(rows, state_codec, observation_codec, codecs.target,
                              residual=config.transition_residual, device=device)
-    del raw, observations
     built = build_networks(state_codec.dim, observation_codec.dim, task_model.num_actions, config,
-                           transition_dim=codecs.target.dim)
+                           transition_dim=codecs.target.dim, num_observation_keys=num_keys)
     nets.update({name: net for name, (net, _) in built.items()})
     network_kwargs.update({name: kwargs for name, (_, kwargs) in built.items()})
+    if num_keys is not None:
+        for start in range(0, len(data), CHUNK_ROWS):
+            chunk = data[start : start + CHUNK_ROWS]
+            nets["likelihood"].set_vocabulary(chunk["observation_key"], chunk["observation"])
+    del raw, observations
     for name in STAGES:
         run_stage(name, data, nets)
     return _finish(run, summary, summary_path, record, stages, nets, encoder, network_kwargs, task_model, manifest,
                    config, device, verbose)
+
+
+def _observation_ids(task_model, observations: torch.Tensor) -> torch.Tensor:
+    """The task's id of every recorded observation (``int64 [N]``), computed chunk by chunk."""
+    return torch.cat([task_model.observation_key(observations[start : start + CHUNK_ROWS]).reshape(-1).long()
+                      for start in range(0, observations.shape[0], CHUNK_ROWS)]) if observations.shape[0] else (
+        torch.zeros(0, dtype=torch.long))
 
 
 def _finish(run, summary, summary_path, record, stages, nets, encoder, network_kwargs, task_model, manifest, config,
@@ -431,14 +448,18 @@ def _finish(run, summary, summary_path, record, stages, nets, encoder, network_k
     if all(ckpt is not None and ckpt["step"] >= ckpt["total_steps"] for ckpt in finals.values()):
         for name in stages:
             restore_networks(nets, finals[name], name)
-        names = ("transition_generator", "observation_generator", "likelihood") + (
-            ("observation_encoder",) if encoder is not None else ())
-        model = LearnedPOMDPModel(
+        names = tuple(name for name in ("transition_generator", "observation_generator", "likelihood") if name in nets)
+        names += ("observation_encoder",) if encoder is not None else ()
+        if "observation_generator" in nets:
+            model_class, observation_nets = LearnedPOMDPModel, (nets["observation_generator"], nets["likelihood"])
+            extra = {"observation_encoder": encoder}
+        else:  # the categorical observation model: one classifier samples and weighs observations
+            model_class, observation_nets, extra = LearnedDiscreteObservationModel, (nets["likelihood"],), {}
+        model = model_class(
             task_model,
             nets["transition_generator"],
-            nets["observation_generator"],
-            nets["likelihood"],
-            observation_encoder=encoder,
+            *observation_nets,
+            **extra,
             network_kwargs={k: network_kwargs[k] for k in names},
             problem={"name": manifest["problem"], "kwargs": manifest["problem_kwargs"]},
             transition_residual=config.transition_residual,
