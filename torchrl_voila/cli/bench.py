@@ -156,6 +156,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--episodes", type=int, default=10, help="episodes per cell (default 10; the paper: 200)")
     parser.add_argument("--problem-kwargs", nargs="*", default=[], metavar="KEY=VALUE", help="problem arguments, e.g. n=20 m=20")
+    parser.add_argument("--env-kwargs", nargs="*", default=[], metavar="KEY=VALUE",
+                        help="arguments of the env only, on top of --problem-kwargs: the world played, while the "
+                             "planners' model keeps the problem's (its prior), e.g. wall_config=3")
     parser.add_argument(
         "--planner-kwargs", nargs="*", default=[], metavar="[PLANNER.]KEY=VALUE",
         help="planner arguments, e.g. num_particles=1000 pomcp.rollout=heuristic",
@@ -195,6 +198,9 @@ def run(args: argparse.Namespace) -> int:
     planner_kwargs = split_planner_kwargs(args.planner_kwargs, args.planner)
     # Fail before any episode: an unknown problem/planner or bad kwargs should cost nothing.
     model = build_model(args.problem, problem_kwargs, flag="--problem-kwargs")
+    env_kwargs = parse_key_values(args.env_kwargs, flag="--env-kwargs")
+    if env_kwargs:
+        build_model(args.problem, {**problem_kwargs, **env_kwargs}, flag="--env-kwargs")
     if getattr(args, "render", False):
         from torchrl_voila.cli.render import check_renderable
 
@@ -213,6 +219,7 @@ def run(args: argparse.Namespace) -> int:
         "config": {
             "problem": args.problem,
             "problem_kwargs": problem_kwargs,
+            **({"env_kwargs": env_kwargs} if env_kwargs else {}),  # absent when unused: older results still resume
             "model": model.name,
             "discount": model.discount,
             "max_episode_steps": model.max_episode_steps,
@@ -251,7 +258,7 @@ def run(args: argparse.Namespace) -> int:
             results = evaluate(
                 args.problem, name, problem_kwargs=problem_kwargs, planner_kwargs=kwargs,
                 episodes=args.episodes, seed=args.seed, workers=args.workers, progress=progress,
-                device=args.device, max_steps=args.max_steps, backend=backend,
+                device=args.device, max_steps=args.max_steps, backend=backend, env_kwargs=env_kwargs,
                 desc=f"{name} @ {budget:g} s" if uses_budget else name, completed=completed, on_result=stream,
             )
             report["in_progress"] = None
@@ -280,7 +287,7 @@ def run(args: argparse.Namespace) -> int:
 
                 picture = render_first_episode(
                     args.problem, problem_kwargs, name, kwargs, seed=args.seed, device=args.device,
-                    max_steps=args.max_steps, path=out / f"episode_{name}_{budget:g}s.png")
+                    max_steps=args.max_steps, path=out / f"episode_{name}_{budget:g}s.png", env_kwargs=env_kwargs)
                 print(f"wrote {picture}", flush=True)
 
     tables = (

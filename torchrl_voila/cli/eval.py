@@ -31,6 +31,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--run", required=True, help="run folder of `voila train` (or a learned_model.pt file)")
     parser.add_argument("--problem", default=None, help="problem to evaluate on (default: the one trained on)")
     parser.add_argument("--problem-arg", action="append", metavar="KEY=VALUE", help="problem constructor argument")
+    parser.add_argument("--env-arg", action="append", metavar="KEY=VALUE",
+                        help="constructor argument of the env only, on top of the problem's: the world played, while "
+                             "the planner's model keeps the problem's (its prior); e.g. --env-arg wall_config=3 "
+                             "--problem-arg wall_config=None plays layout 3 with a belief over all five")
     parser.add_argument("--episodes", type=int, default=20, help="episodes (paper: 100)")
     parser.add_argument("--budget", type=float, default=0.1, help="planning time per step in seconds (paper: 1.0)")
     parser.add_argument("--num-simulations", type=int, default=None, help="VOPP simulations per iteration")
@@ -122,6 +126,10 @@ def run(args: argparse.Namespace) -> int:
     if args.problem is None and not args.problem_arg:
         problem_kwargs = dict(recorded.get("kwargs", {}))
     problem_model = build_model(problem, problem_kwargs, flag="--problem-arg")  # a bad argument fails here, named
+    env_kwargs = parse_problem_args(args.env_arg, "--env-arg") if args.env_arg else {}
+    if env_kwargs:
+        build_model(problem, {**problem_kwargs, **env_kwargs}, flag="--env-arg")
+    args.env_kwargs = env_kwargs
     if getattr(args, "render", None):
         from torchrl_voila.cli.render import check_renderable
 
@@ -142,6 +150,7 @@ def run(args: argparse.Namespace) -> int:
         "model_checksum": saved.checksum,  # a retrained model at the same path is another experiment
         "problem": problem,
         "problem_kwargs": problem_kwargs,
+        **({"env_kwargs": env_kwargs} if env_kwargs else {}),  # absent when unused: older results still resume
         "planner": "vopp",
         "planner_kwargs": planner_kwargs,
         **{name: getattr(saved, name) for name in INFERENCE_OPTIONS},  # the values the model used
@@ -191,6 +200,7 @@ def run(args: argparse.Namespace) -> int:
 
         picture = render_first_episode(
             problem, problem_kwargs, "vopp", planner_kwargs, seed=args.seed, device=args.device, path=Path(args.render),
+            env_kwargs=env_kwargs,
             planner_model=functools.partial(load_learned_model, str(model_path), problem, problem_kwargs, args.device,
                                             args.inference_options))
         print(f"first episode drawn to {picture}")
@@ -254,6 +264,7 @@ def _evaluate(evaluate, problem, problem_kwargs, planner_kwargs, model_path, arg
         planner_model=functools.partial(load_learned_model, str(model_path), problem, problem_kwargs, args.device,
                                         args.inference_options),
         desc=f"VOPP + learned model on {problem}",
+        env_kwargs=getattr(args, "env_kwargs", None),
         completed=completed,
         on_result=on_result,
         backend=backend,

@@ -27,13 +27,14 @@ def check_renderable(model, problem: str) -> None:
 
 def render_first_episode(problem: str, problem_kwargs: dict, planner, planner_kwargs: dict, *, seed: int,
                          path: Path, device=None, max_steps: int | None = None,
-                         planner_model: Callable | None = None) -> Path:
-    """Play episode ``seed`` of ``planner`` on ``problem`` and write its strip to ``path``."""
+                         planner_model: Callable | None = None, env_kwargs: dict | None = None) -> Path:
+    """Play episode ``seed`` of ``planner`` on ``problem`` and write its strip to ``path``
+    (``env_kwargs``: the env's own arguments on top of ``problem_kwargs``, as for ``evaluate``)."""
     from torchrl_voila.envs import make, make_model
     from torchrl_voila.envs.mujoco.episode_picture import EpisodeRecorder, episode_strip
     from torchrl_voila.trainers.evaluation import build_planner, run_episode
 
-    env = make(problem, device=device, expose_state=True, **problem_kwargs)
+    env = make(problem, device=device, expose_state=True, **{**problem_kwargs, **(env_kwargs or {})})
     if planner_model is not None:
         model = planner_model()
     else:

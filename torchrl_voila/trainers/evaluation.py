@@ -265,11 +265,12 @@ class _EvaluationSpec:
     max_steps: int | None
     planner_model: Callable | None
     problem_target: str | None  # so problems registered at run time resolve in workers too
+    env_kwargs: dict = dataclasses.field(default_factory=dict)  # the env's only, on top of problem_kwargs
 
     def build(self):
         if self.problem_target is not None:
             problem_registry.register(self.problem, self.problem_target)
-        env = problem_registry.make(self.problem, device=self.device, **self.problem_kwargs)
+        env = problem_registry.make(self.problem, device=self.device, **{**self.problem_kwargs, **self.env_kwargs})
         if self.planner_model is not None:
             model = self.planner_model()
         else:  # the planner's own copy of the true model (hand-crafted problems)
@@ -330,6 +331,7 @@ def evaluate(
     completed: Iterable[EpisodeResult] | None = None,
     on_result: Callable[[EpisodeResult], None] | None = None,
     backend: str | RayBackend = "local",
+    env_kwargs: Mapping | None = None,
 ) -> list[EpisodeResult]:
     """Run ``episodes`` episodes of a planner on a registered problem.
 
@@ -359,6 +361,10 @@ def evaluate(
             on the Ray cluster this process is connected to, else a new local one) or a
             :class:`~torchrl_voila._ray.RayBackend` (address, CPUs and GPUs per task, retries).
             Every backend gives the same results for the same seeds (fixed iterations).
+        env_kwargs: constructor arguments of the *env* only, on top of ``problem_kwargs``: the
+            world the episodes play in, while the planner's model keeps ``problem_kwargs`` (its
+            prior). E.g. ``{"wall_config": 3}`` plays LeggedNavigation's third layout while the
+            planner's belief stays uniform over all five, to be inferred from the camera.
 
     Returns:
         The episodes' results, in seed order.
@@ -386,6 +392,7 @@ def evaluate(
         max_steps=max_steps,
         planner_model=planner_model,
         problem_target=problem_registry._REGISTRY.get(key) if workers > 1 or ray_backend else None,
+        env_kwargs=dict(env_kwargs or {}),
     )
     seeds = [int(seed) + i for i in range(episodes)]
     done = {r.seed: r for r in (completed or ())}
