@@ -113,7 +113,7 @@ class ObservationClassifier(_Wrappable):
 
     def forward(self, next_state, action) -> torch.Tensor:
         self._check(next_state, action)
-        return self.net.body(self._hidden(next_state) + self.net.action_embedding(action))
+        return self.net.run_body(self._hidden(next_state) + self.net.action_embedding(action))
 
     def log_prob(self, next_state, action, key) -> torch.Tensor:
         """``log p(key | s', a)`` ``[N]`` (normalised over the ids)."""
@@ -126,7 +126,7 @@ class ObservationClassifier(_Wrappable):
         """``log p(key_b | s'_bp, a_b)`` ``[B, P]`` of ``P`` states per row (a filter's weights;
         unchecked: for hot paths). ``next_state`` ``[B, P, state_dim]``, ``action`` and ``key`` ``[B]``."""
         h = self._hidden(next_state) + self.net.action_embedding(action).unsqueeze(-2)
-        logits = self.net.body(h).float()
+        logits = self.net.run_body(h).float()
         index = key.long().reshape(-1, 1, 1).expand(*logits.shape[:-1], 1)
         return (logits.gather(-1, index).squeeze(-1) - torch.logsumexp(logits, -1))
 
