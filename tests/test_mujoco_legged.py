@@ -174,3 +174,18 @@ def test_random_policy_collector_run():
     assert batch["next", "observation"].shape == (2, 4, 3, 32, 32)
     assert batch["next", "observation"].dtype == torch.uint8
     assert batch["state", "wall_config"].shape == (2, 4)
+
+
+def test_leaf_value_follows_the_route_around_the_walls(model):
+    """The leaf is the return of driving the geodesic route: it prefers the side of wall A where
+    the configuration leaves its gap, is near +500 by the goal, lower facing away from the
+    route, and the collision's -500 inside a wall."""
+    bottom, top = (-4.5, -6.0), (-4.5, 6.0)
+    gap_below = model.leaf_value(placed(model, [bottom, top], 0.0, 1))  # config 1: wall A's gap at the bottom
+    gap_above = model.leaf_value(placed(model, [bottom, top], 0.0, 3))  # config 3: at the top
+    assert gap_below[0] > gap_below[1] + 5 and gap_above[1] > gap_above[0] + 5
+    near_goal = model.leaf_value(placed(model, [(7.5, -6.5)], -math.pi / 2, 1))
+    assert 450 < float(near_goal) <= 500
+    facing, away = (model.leaf_value(placed(model, [(7.5, -4.0)], yaw, 1)) for yaw in (-math.pi / 2, math.pi / 2))
+    assert float(facing) > float(away)
+    assert float(model.leaf_value(placed(model, [(WALL_X[0], 5.0)], 0.0, 1))) == -500.0

@@ -349,3 +349,67 @@ class LeggedNavigation(RobotProblem):
 
     def _is_success(self, state):
         return self._in_goal(state["position"][:, :2])
+
+    # ------------------------------------------------------------------ leaf value
+    #: cell of the leaf value's distance grid (m): a decision moves the robot about 0.5 m
+    leaf_cell: float = 0.2
+
+    def _goal_fields(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(distance, heading)``, ``float32[6, H, W]`` each, by wall configuration (row 0 unused):
+        the geodesic distance (m) from each cell centre to the goal disc over the cells the
+        robot's disc fits (``inf`` elsewhere), and the direction of steepest descent of that
+        distance (the heading that follows the route). Built once per model (about 0.1 s)."""
+        cached = self.__dict__.get("_goal_field_cache")
+        if cached is not None and cached[0].device == self.device:
+            return cached
+        from torchrl_voila.envs.mujoco.oracle import distance_field
+
+        x_lo, x_hi, y_lo, y_hi = self.world_bounds
+        cell = self.leaf_cell
+        rows, cols = math.ceil((y_hi - y_lo) / cell), math.ceil((x_hi - x_lo) / cell)
+        ys = y_lo + cell * (torch.arange(rows) + 0.5)
+        xs = x_lo + cell * (torch.arange(cols) + 0.5)
+        grid_y, grid_x = torch.meshgrid(ys, xs, indexing="ij")
+        centres = torch.stack([grid_x, grid_y], -1).reshape(-1, 2)
+        radius = self.robot.radius
+        inside = ((centres[:, 0] > x_lo + radius) & (centres[:, 0] < x_hi - radius)
+                  & (centres[:, 1] > y_lo + radius) & (centres[:, 1] < y_hi - radius))
+        configs = torch.arange(1, 6)
+        rectangles = torch.cat([self.static_rectangles.cpu().expand(5, *self.static_rectangles.shape),
+                                self.wall_rectangles.cpu()[configs]], 1)
+        free = torch.stack([inside & ~disc_hits_rectangles(centres, radius, rectangles[k]) for k in range(5)])
+        goal = ((centres - torch.tensor(GOAL_CENTRE)).norm(dim=-1) <= GOAL_RADIUS).expand(5, -1)
+        distance = distance_field(free.reshape(5, rows, cols), goal.reshape(5, rows, cols), cell)
+        finite = torch.where(torch.isfinite(distance), distance, distance[torch.isfinite(distance)].max() + cell)
+        d_row, d_col = torch.gradient(finite, dim=(1, 2))
+        heading = torch.atan2(-d_row, -d_col)
+        pad = lambda t: torch.cat([t[:1], t]).to(self.device)  # noqa: E731 - index = configuration
+        cached = (pad(distance), pad(heading))
+        object.__setattr__(self, "_goal_field_cache", cached)
+        return cached
+
+    def _leaf_value(self, state, depth, generator):
+        """The return of driving the route to the goal at ``forward``'s speed, after turning to it.
+
+        ``n = d / (v * dt) + |heading error| / (w * dt)`` decisions for a route of ``d`` metres
+        (the geodesic distance around the walls of the state's configuration,
+        :meth:`_goal_fields`) and the turn that faces it; the value is ``-sum_{i<n} gamma^i +
+        gamma^n * 500``. A state off the grid's free cells (its disc overlaps a wall) is worth
+        the collision's -500. Full-information and collision-free, so optimistic where the way
+        is narrow, and far more informative than a random rollout, which scores every leaf
+        40-80 decisions from the goal alike (docs/results.md).
+        """
+        distance, heading = self._goal_fields()
+        xy, yaw = self.robot_xy_yaw(state)
+        x_lo, _, y_lo, _ = self.world_bounds
+        rows, cols = distance.shape[1:]
+        col = ((xy[..., 0] - x_lo) / self.leaf_cell).floor().long().clamp(0, cols - 1)
+        row = ((xy[..., 1] - y_lo) / self.leaf_cell).floor().long().clamp(0, rows - 1)
+        config = state["wall_config"].reshape(-1).long()
+        d = distance[config, row, col]
+        turn = (torch.remainder(yaw - heading[config, row, col] + math.pi, 2 * math.pi) - math.pi).abs()
+        dt = self.commands.decision_time
+        n = d / (self.commands.forward_speed * dt) + turn / (self.commands.turn_rate * dt)
+        gamma = self.discount
+        value = -(1 - gamma ** n) / (1 - gamma) + gamma ** n * GOAL_REWARD
+        return torch.where(torch.isfinite(d), value, torch.full_like(value, COLLISION_REWARD)).float()
