@@ -362,14 +362,18 @@ class LearnedPOMDPModel(LearnedInference, POMDPModel):
             sample = state_vector[:, : self.target_codec.dim] + sample
         return self._next_state(state, sample)
 
+    def _sample_observation(self, next_state, action, generator):
+        """``o = f_Z(s', a, omega_Z)`` for flat rows ``[N]``, decoded into the observation spec."""
+        # Condition f_Z on the state actually returned (projected into the state space).
+        next_vector = self.state_codec.encode(next_state)
+        omega_z = self._noise(action.shape[0], self.observation_codec.dim, generator)
+        return self.observation_codec.decode(self.observation_generator(next_vector, action, omega_z))
+
     @torch.no_grad()
     def _step(self, state, action, generator):
         n = action.shape[0]
         next_state = self._transition(state, action, generator)
-        # Condition f_Z on the state actually returned (projected into the state space).
-        next_vector = self.state_codec.encode(next_state)
-        omega_z = self._noise(n, self.observation_codec.dim, generator)
-        observation = self.observation_codec.decode(self.observation_generator(next_vector, action, omega_z))
+        observation = self._sample_observation(next_state, action, generator)
         reward, terminated = self.task_model.reward_and_termination(state, action, next_state)
         return TensorDict(
             {

@@ -18,7 +18,6 @@ widening. Transitions, rewards, tasks and heuristics are as in
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDict
 from torch import nn
 
 from torchrl_voila.envs.learned import LearnedPOMDPModel
@@ -102,18 +101,10 @@ class LearnedDiscreteObservationModel(LearnedPOMDPModel):
         return self.task_model._observation_key(observation)
 
     # ------------------------------------------------------------------ sampling and weighing
-    @torch.no_grad()
-    def _step(self, state, action, generator):
-        n = action.shape[0]
-        next_state = self._transition(state, action, generator)
+    def _sample_observation(self, next_state, action, generator):
+        """An id drawn from ``p(. | s', a)``, emitted as the observation it stands for."""
         key = self.observation_classifier.sample(self.state_codec.encode(next_state), action, generator=generator)
-        observation = self.observation_codec.decode(self.observation_classifier.observation_of(key))
-        reward, terminated = self.task_model.reward_and_termination(state, action, next_state)
-        return TensorDict(
-            {"state": next_state, "observation": observation, "reward": reward.float(), "terminated": terminated.bool()},
-            batch_size=[n],
-            device=self.device,
-        )
+        return self.observation_codec.decode(self.observation_classifier.observation_of(key))
 
     @torch.no_grad()
     def _observation_log_prob(self, next_state, action, observation):
