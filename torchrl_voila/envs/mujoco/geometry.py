@@ -12,10 +12,14 @@ of the rotation matrix, ``[r00, r10, r20, r01, r11, r21]``.
 """
 from __future__ import annotations
 
+import math
+
 import torch
 
 __all__ = [
     "disc_hits_rectangles",
+    "grid_cells",
+    "grid_index",
     "rectangle_distance",
     "yaw_to_6d",
     "yaw_from_6d",
@@ -155,3 +159,35 @@ def rotation_to_quaternion(rotation: torch.Tensor) -> torch.Tensor:
     q = picked / (2 * squares.gather(-1, best[..., None]).clamp(min=1e-12).sqrt())
     q = torch.where(q[..., :1] < 0, -q, q)
     return torch.nn.functional.normalize(q, dim=-1)
+
+
+def grid_cells(bounds, cell: float) -> tuple[tuple[int, int], torch.Tensor]:
+    """``((rows, cols), centres)`` of a square-cell grid over ``bounds = (x_lo, x_hi, y_lo, y_hi)``:
+    the centres ``float32[rows * cols, 2]`` row-major, ``(x, y)`` each (row = y, column = x).
+
+    Examples:
+        >>> shape, centres = grid_cells((0.0, 2.0, 0.0, 1.0), 1.0)
+        >>> shape, centres.tolist()
+        ((1, 2), [[0.5, 0.5], [1.5, 0.5]])
+    """
+    x_lo, x_hi, y_lo, y_hi = bounds
+    shape = (math.ceil((y_hi - y_lo) / cell), math.ceil((x_hi - x_lo) / cell))
+    ys = y_lo + cell * (torch.arange(shape[0]) + 0.5)
+    xs = x_lo + cell * (torch.arange(shape[1]) + 0.5)
+    grid_y, grid_x = torch.meshgrid(ys, xs, indexing="ij")
+    return shape, torch.stack([grid_x, grid_y], -1).reshape(-1, 2)
+
+
+def grid_index(xy: torch.Tensor, bounds, cell: float, shape) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(row, col, inside)`` of the cells of :func:`grid_cells` holding points ``xy`` ``[..., 2]``:
+    indices clamped onto the grid, and whether each point lies on it.
+
+    Examples:
+        >>> grid_index(torch.tensor([[1.2, 0.3], [5.0, 0.3]]), (0.0, 2.0, 0.0, 1.0), 1.0, (1, 2))
+        (tensor([0, 0]), tensor([1, 1]), tensor([ True, False]))
+    """
+    x_lo, _, y_lo, _ = bounds
+    col = ((xy[..., 0] - x_lo) / cell).floor().long()
+    row = ((xy[..., 1] - y_lo) / cell).floor().long()
+    inside = (row >= 0) & (row < shape[0]) & (col >= 0) & (col < shape[1])
+    return row.clamp(0, shape[0] - 1), col.clamp(0, shape[1] - 1), inside

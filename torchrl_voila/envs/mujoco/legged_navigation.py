@@ -59,7 +59,7 @@ from tensordict import TensorDict
 from torchrl.data import Bounded
 
 from torchrl_voila.envs.mujoco.commands import CommandSet
-from torchrl_voila.envs.mujoco.geometry import disc_hits_rectangles
+from torchrl_voila.envs.mujoco.geometry import disc_hits_rectangles, grid_cells, grid_index
 from torchrl_voila.envs.mujoco.problem import RobotProblem
 from torchrl_voila.envs.mujoco.scene import Box, box_rectangles, build_scene
 from torchrl_voila.envs.mujoco.sensors import Camera
@@ -366,11 +366,7 @@ class LeggedNavigation(RobotProblem):
 
         x_lo, x_hi, y_lo, y_hi = self.world_bounds
         cell = self.leaf_cell
-        rows, cols = math.ceil((y_hi - y_lo) / cell), math.ceil((x_hi - x_lo) / cell)
-        ys = y_lo + cell * (torch.arange(rows) + 0.5)
-        xs = x_lo + cell * (torch.arange(cols) + 0.5)
-        grid_y, grid_x = torch.meshgrid(ys, xs, indexing="ij")
-        centres = torch.stack([grid_x, grid_y], -1).reshape(-1, 2)
+        (rows, cols), centres = grid_cells(self.world_bounds, cell)
         radius = self.robot.radius
         inside = ((centres[:, 0] > x_lo + radius) & (centres[:, 0] < x_hi - radius)
                   & (centres[:, 1] > y_lo + radius) & (centres[:, 1] < y_hi - radius))
@@ -401,10 +397,7 @@ class LeggedNavigation(RobotProblem):
         """
         distance, heading = self._goal_fields()
         xy, yaw = self.robot_xy_yaw(state)
-        x_lo, _, y_lo, _ = self.world_bounds
-        rows, cols = distance.shape[1:]
-        col = ((xy[..., 0] - x_lo) / self.leaf_cell).floor().long().clamp(0, cols - 1)
-        row = ((xy[..., 1] - y_lo) / self.leaf_cell).floor().long().clamp(0, rows - 1)
+        row, col, _ = grid_index(xy, self.world_bounds, self.leaf_cell, distance.shape[1:])
         config = state["wall_config"].reshape(-1).long()
         d = distance[config, row, col]
         turn = (torch.remainder(yaw - heading[config, row, col] + math.pi, 2 * math.pi) - math.pi).abs()

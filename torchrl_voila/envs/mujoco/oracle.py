@@ -33,7 +33,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from torchrl_voila.envs.mujoco.geometry import disc_hits_rectangles, rectangle_distance
+from torchrl_voila.envs.mujoco.geometry import disc_hits_rectangles, grid_cells, grid_index, rectangle_distance
 from torchrl_voila.envs.mujoco.motion import REST, UNKNOWN, MotionTable
 
 __all__ = ["OraclePolicy", "distance_field", "motion_table"]
@@ -162,11 +162,7 @@ class OraclePolicy(TensorDictModuleBase):
         noise[0] = 0.0
         self._noise = noise  # [samples, horizon, 3]
         self.motion = motion_table(model, model.robot.oracle_motion if motion is None else motion)
-        self.shape = (math.ceil((y_hi - y_lo) / self.cell), math.ceil((x_hi - x_lo) / self.cell))
-        ys = y_lo + self.cell * (torch.arange(self.shape[0]) + 0.5)
-        xs = x_lo + self.cell * (torch.arange(self.shape[1]) + 0.5)
-        grid_y, grid_x = torch.meshgrid(ys, xs, indexing="ij")
-        self.centres = torch.stack([grid_x, grid_y], -1).reshape(-1, 2)  # [H * W, 2]
+        self.shape, self.centres = grid_cells(model.world_bounds, self.cell)  # centres [H * W, 2]
         self.sequences = torch.tensor(list(itertools.product(range(model.num_actions), repeat=self.horizon)))
         self._cache: dict[bytes, torch.Tensor] = {}
         self._last_actions: torch.Tensor | None = None
@@ -195,12 +191,8 @@ class OraclePolicy(TensorDictModuleBase):
         return self._cache[key]
 
     def _lookup(self, grid: torch.Tensor, xy: torch.Tensor, outside) -> torch.Tensor:
-        x_lo, _, y_lo, _ = self.model.world_bounds
-        col = ((xy[..., 0] - x_lo) / self.cell).floor().long()
-        row = ((xy[..., 1] - y_lo) / self.cell).floor().long()
-        valid = (row >= 0) & (row < self.shape[0]) & (col >= 0) & (col < self.shape[1])
-        values = grid[row.clamp(0, self.shape[0] - 1), col.clamp(0, self.shape[1] - 1)]
-        return torch.where(valid, values, torch.as_tensor(outside, dtype=grid.dtype))
+        row, col, valid = grid_index(xy, self.model.world_bounds, self.cell, self.shape)
+        return torch.where(valid, grid[row, col], torch.as_tensor(outside, dtype=grid.dtype))
 
     def sequence_costs(self, xy: torch.Tensor, yaw: torch.Tensor, rectangles: torch.Tensor,
                        goal: torch.Tensor, previous: int = UNKNOWN) -> torch.Tensor:
