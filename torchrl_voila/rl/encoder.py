@@ -14,12 +14,11 @@ import os
 from pathlib import Path
 
 import torch
-from torchrl.data import Unbounded
 
 from torchrl_voila.io.fileformat import CheckpointError, check_plain_kwargs, state_checksum
 from torchrl_voila.modules.autoencoder import ImageEncoder
 
-__all__ = ["encoder_from_record", "encoder_record", "latent_spec", "load_encoder"]
+__all__ = ["encoder_from_record", "encoder_record", "load_encoder"]
 
 
 def load_encoder(source: str | os.PathLike | torch.nn.Module, image_shape=None) -> ImageEncoder:
@@ -76,11 +75,6 @@ def _stage_encoder(run: Path, image_shape) -> ImageEncoder:
     autoencoder, _ = build_autoencoder(tuple(image_shape), config)
     restore_networks({IMAGE_STAGE: autoencoder}, stage, IMAGE_STAGE)
     return autoencoder.encoder.eval().requires_grad_(False)
-
-
-def latent_spec(encoder: ImageEncoder) -> Unbounded:
-    """The (unbatched) observation spec of the encoder's latent, what the networks read."""
-    return Unbounded(shape=(int(encoder.latent_dim),), dtype=torch.float32)
 
 
 def encoder_record(encoder: ImageEncoder, source) -> dict:

@@ -24,7 +24,8 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl_voila.envs.encoder_transform import ImageEncoderTransform
 from torchrl_voila.io.fileformat import CheckpointError, check_plain_kwargs, load_checkpoint
 from torchrl_voila.rl.config import RSACConfig
-from torchrl_voila.rl.encoder import encoder_from_record, latent_spec, load_encoder
+from torchrl_voila.envs.learned import latent_observation_spec
+from torchrl_voila.rl.encoder import encoder_from_record, load_encoder
 from torchrl_voila.rl.networks import ACTOR_STATE_KEYS, LAST_ACTION_KEY, NO_ACTION, make_networks
 
 __all__ = ["RSACPlanner", "RUN_CHECKPOINT", "CHECKPOINT_KIND", "load_run"]
@@ -112,7 +113,7 @@ class RSACPlanner(TensorDictModuleBase):
             if state.get("encoder") is not None:  # the frozen VOiLA encoder the run was trained through
                 encoder = encoder_from_record(state["encoder"], f"run {run}")
             try:
-                spec = model.observation_spec if encoder is None else latent_spec(encoder)
+                spec = model.observation_spec if encoder is None else latent_observation_spec(encoder)
                 actor = make_networks(spec, model.action_spec, config).actor
                 actor.load_state_dict(state["actor"])
             except (RuntimeError, ValueError, KeyError) as err:

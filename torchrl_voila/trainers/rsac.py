@@ -45,7 +45,8 @@ from torchrl_voila.envs.registry import make_model
 from torchrl_voila.io.atomic import atomic_write_json
 from torchrl_voila.io.lock import FolderLockedError, folder_lock
 from torchrl_voila.rl.config import RSACConfig
-from torchrl_voila.rl.encoder import encoder_from_record, encoder_record, latent_spec, load_encoder
+from torchrl_voila.envs.learned import latent_observation_spec
+from torchrl_voila.rl.encoder import encoder_from_record, encoder_record, load_encoder
 from torchrl_voila.rl.env import make_training_env
 from torchrl_voila.rl.evaluation import evaluate_actor
 from torchrl_voila.rl.loss import make_loss, slice_loss
@@ -202,7 +203,7 @@ def _run(problem, run, frames, problem_kwargs, problem_record, model, config, st
     device = torch.device(config.device)
     torch.manual_seed(config.seed)
     encoder = None if encoder_state is None else encoder_from_record(encoder_state, "the image encoder").to(device)
-    nets = make_networks(model.observation_spec if encoder is None else latent_spec(encoder), model.action_spec,
+    nets = make_networks(model.observation_spec if encoder is None else latent_observation_spec(encoder), model.action_spec,
                          config)
     loss, target_updater = make_loss(nets, model.num_actions, model.discount, config)
     optimizer = torch.optim.Adam(loss.parameters(), lr=config.learning_rate)
