@@ -21,13 +21,11 @@ import torch
 from torch import nn
 
 from torchrl_voila.envs.learned import LearnedPOMDPModel
+from torchrl_voila.envs.learned_persistence import OBSERVATION_MODEL_KEY
 from torchrl_voila.envs.model import POMDPModel
 from torchrl_voila.modules.observation_classifier import ObservationClassifier
 
 __all__ = ["LearnedDiscreteObservationModel", "OBSERVATION_MODEL_KEY"]
-
-#: the entry of a saved model that names its observation model (absent: continuous)
-OBSERVATION_MODEL_KEY = "observation_model"
 
 
 class LearnedDiscreteObservationModel(LearnedPOMDPModel):
@@ -120,10 +118,10 @@ class LearnedDiscreteObservationModel(LearnedPOMDPModel):
         return self.likelihood_exponent * self.observation_classifier.grouped_log_prob(state_vector, action, key)
 
     # ------------------------------------------------------------------ persistence
-    def _saved_networks(self) -> tuple[str, ...]:
-        return ("transition_generator", "likelihood")
+    #: the classifier is saved once, as ``"likelihood"`` (:mod:`~torchrl_voila.envs.learned_persistence`)
+    saved_networks = ("transition_generator", "likelihood")
+    saved_observation_model = "categorical"
 
-    def state_dict(self):
-        out = super().state_dict()
-        out[OBSERVATION_MODEL_KEY] = "categorical"
-        return out
+    @classmethod
+    def _from_networks(cls, task_model, networks, **kwargs):
+        return cls(task_model, networks["transition_generator"], networks["likelihood"], **kwargs)
