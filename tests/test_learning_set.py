@@ -11,7 +11,7 @@ from torchrl_voila.data import state_codecs
 from torchrl_voila.envs import make_model
 from torchrl_voila.modules.networks import FeatureMoments, FeatureNormalizer
 from torchrl_voila.trainers.learning_set import LearningSet, transition_tuples
-from torchrl_voila.trainers.stages import fit_normalization
+from torchrl_voila.trainers.stages import fit_stage_normalization
 from torchrl_voila.trainers.training import TrainingConfig, build_networks
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -77,7 +77,7 @@ def test_streaming_statistics_equal_those_of_the_whole_set(navigation):
     config = TrainingConfig(hidden_dim=8, num_layers=1, likelihood_ensemble=1)
     nets = {name: net for name, (net, _) in build_networks(codecs.input.dim, SpecCodec(model.observation_spec).dim,
                                                            model.num_actions, config, codecs.target.dim).items()}
-    fit_normalization(nets, data, "diffusion")
+    fit_stage_normalization(nets, data, "diffusion")
     reference = FeatureNormalizer(codecs.input.dim).fit(whole["state"])
     torch.testing.assert_close(nets["transition_denoiser"].cond_normalizer.loc, reference.loc)
     torch.testing.assert_close(nets["transition_denoiser"].cond_normalizer.scale, reference.scale)

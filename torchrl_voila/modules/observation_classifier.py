@@ -52,6 +52,7 @@ class ObservationClassifier(_Wrappable):
 
     default_in_keys = ("next_state", "action")
     default_out_keys = ("observation_logits",)
+    normalized_inputs = ("cond_normalizer",)  # fit_normalization(next_state)
 
     def __init__(
         self,
@@ -80,12 +81,6 @@ class ObservationClassifier(_Wrappable):
         self.register_buffer("seen", torch.zeros(self.num_keys, dtype=torch.bool))
 
     # ------------------------------------------------------------------ data
-    def fit_normalization(self, next_state: "torch.Tensor | None" = None) -> "ObservationClassifier":
-        """Fit the state standardisation to training data (a tensor or ``FeatureMoments``)."""
-        if next_state is not None:
-            self.cond_normalizer.fit(next_state)
-        return self
-
     @torch.no_grad()
     def set_vocabulary(self, keys: torch.Tensor, observations: torch.Tensor) -> None:
         """Record, for each id in ``keys`` ``[M]``, the first of its ``observations`` ``[M, obs_dim]``

@@ -37,7 +37,7 @@ from torchrl_voila.trainers.checkpoint import (
 from torchrl_voila.trainers.config import IMAGE_STAGE, STAGE_NETWORKS, STAGES, TrainingConfig
 from torchrl_voila.trainers.learning_set import CHUNK_ROWS, LearningSet
 
-__all__ = ["TrainingDivergedError", "train_stage", "fit_normalization", "restore_networks", "likelihood_spread"]
+__all__ = ["TrainingDivergedError", "train_stage", "fit_stage_normalization", "restore_networks", "likelihood_spread"]
 
 
 class TrainingDivergedError(RuntimeError):
@@ -358,8 +358,9 @@ def restore_networks(nets: dict, checkpoint: dict, stage: str) -> None:
         nets[name].eval()
 
 
-def fit_normalization(nets: dict, data: TensorDict | LearningSet, stage: str) -> None:
-    """Fit ``stage``'s networks' standardisation to the data (one streaming pass over chunks)."""
+def fit_stage_normalization(nets: dict, data: TensorDict | LearningSet, stage: str) -> None:
+    """Fit ``stage``'s networks' standardisation to the data (one streaming pass over chunks), through
+    the networks' ``fit_normalization`` (that of :class:`~torchrl_voila.modules.trunk._Wrappable`)."""
     if stage == IMAGE_STAGE:  # images are scaled to [0, 1]; nothing to fit
         return
     if stage == "distill":  # the student works in its teacher's standardised space

@@ -78,7 +78,7 @@ from torchrl_voila.trainers.config import (
 )
 from torchrl_voila.trainers.curves import plot_training_curves
 from torchrl_voila.trainers.learning_set import CHUNK_ROWS, transition_tuples
-from torchrl_voila.trainers.stages import TrainingDivergedError, fit_normalization, restore_networks, train_stage
+from torchrl_voila.trainers.stages import TrainingDivergedError, fit_stage_normalization, restore_networks, train_stage
 
 __all__ = ["STAGES", "STAGE_NETWORKS", "ProvenanceError", "TrainingConfig", "TrainingDivergedError", "build_networks",
            "train_voila"]
@@ -366,7 +366,7 @@ def _run_stages(data_dir, run, manifest, task_model, stage, config, resume, prog
         if removed and verbose:
             print(f"stage {name}: removed the {', '.join(removed)} checkpoint made from its old networks")
         if checkpoint is None:
-            fit_normalization(nets, data, name)
+            fit_stage_normalization(nets, data, name)
         result = train_stage(
             name, data, nets, teachers, config, run.checkpoint_path(name), checkpoint, loggers, progress, on_step,
             provenance=provenance,
