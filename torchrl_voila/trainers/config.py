@@ -55,7 +55,7 @@ STAGE_FIELDS = {
 
 @dataclasses.dataclass
 class TrainingConfig:
-    """Hyperparameters of VOiLA training (defaults: ~16 minutes on a 2-core CPU for FloorPositioning).
+    """Hyperparameters of VOiLA training (defaults chosen on FloorPositioning; docs/voila.md says why).
 
     The paper gives no training hyperparameters; :meth:`large` is the networks' default
     width (256) with larger batches and more steps, for a GPU.
@@ -63,8 +63,7 @@ class TrainingConfig:
 
     diffusion_steps: int = 40_000
     #: the one-pass student needs far more steps than its loss suggests to be as sharp at
-    #: walls as its ODE teacher (FloorPositioning, pushes into each wall at omega = 0: 1-41 %
-    #: of them crossed at 20,000 steps, 0-8 % at 80,000; benchmarks/floor_wall_leaks.py)
+    #: walls as its ODE teacher (docs/voila.md, "Longer distillation"; benchmarks/floor_wall_leaks.py)
     distill_steps: int = 80_000
     likelihood_steps: int = 9000
     #: the image autoencoder (image problems only; see :func:`stages_for`)
@@ -75,7 +74,7 @@ class TrainingConfig:
     #: widths of the encoder's strided convolutions (each halves the image; the decoder mirrors them)
     autoencoder_channels: tuple = (32, 64, 128)
     batch_size: int = 256
-    #: in-batch InfoNCE scores an N x N matrix: cost grows ~N^2 (256 is ~20x slower than 64 on CPU)
+    #: in-batch InfoNCE scores an N x N matrix: its cost grows about as N^2
     likelihood_batch_size: int = 64
     #: likelihood minibatches are clusters of this many nearest neighbours in observation
     #: (hard negatives: the states that explain alike observations; data.NeighbourhoodSampler);
@@ -95,8 +94,8 @@ class TrainingConfig:
     likelihood_ensemble: int = 3
     #: random Fourier features of the state that the denoisers and generators are conditioned
     #: on (0: raw inputs): a wall makes f_T a step function of the state (blocked or moved).
-    #: Low frequencies generalise best to held-out states (FloorPositioning, share of blocked
-    #: moves f_T's teacher gets right: scale 5 -> 0.69, 2.5 -> 0.81, 0.6 -> 0.90; none: 0.77)
+    #: Low frequencies generalise best to held-out states (docs/voila.md, "Fourier features
+    #: of the samplers' condition")
     sampler_fourier_features: int = 32
     sampler_fourier_scale: float = 0.6
     #: the distilled generators' own width (None: ``hidden_dim``). The teacher runs
@@ -113,7 +112,7 @@ class TrainingConfig:
     num_ode_steps: int = 32
     #: f_T learns the step ``s' - s`` instead of ``s'``: standardised, a step's scale is a
     #: fraction of the state's range, so the same relative error is that much smaller in
-    #: state units (FloorPositioning: 1.2 cm -> see docs/results.md)
+    #: state units (docs/voila.md, "Residual transitions")
     transition_residual: bool = True
     #: teacher ODE samples precomputed per transition for distillation (0: run the ODE every step)
     distill_noise_draws: int = 4

@@ -289,9 +289,9 @@ def _train_locked(data_dir, run, manifest, stage, config, resume, progress, verb
         "data_checksum": manifest["checksum"],
         "config": dataclasses.asdict(config),
     }
-    # Late in training, tiny gradients and Adam moments turn denormal, which made CPU training
-    # up to 5x slower (measured on the likelihood stage); flushing them to zero changes nothing
-    # that matters. torch has no getter for the flag, so it is restored to torch's default (off).
+    # Late in training, tiny gradients and Adam moments turn denormal, which slows CPU arithmetic
+    # on them (docs/voila.md, "Training on a CPU"); flushing them to zero changes nothing that
+    # matters. torch has no getter for the flag, so it is restored to torch's default (off).
     flush_denormal = torch.device(config.device).type == "cpu" and torch.set_flush_denormal(True)
     try:
         with torch.random.fork_rng(devices=[]):  # leave the caller's global RNG as it was
