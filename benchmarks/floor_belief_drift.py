@@ -182,7 +182,7 @@ def main(argv=None) -> dict:
     for key, value in out.items():
         print(f"{key:30s} {value}")
     if args.json:
-        from torchrl_voila.data.atomic import atomic_write_json
+        from torchrl_voila.io.atomic import atomic_write_json
 
         atomic_write_json(args.json, out)
     return out

@@ -138,7 +138,7 @@ def main(argv=None) -> int:
             cells = "  ".join(f"{v['crossed']:>10.3f} / {v['moved']:.3f}" for v in row[part].values())
             print(f"{row['push']:50s} {cells}")
     if args.json:
-        from torchrl_voila.data.atomic import atomic_write_json
+        from torchrl_voila.io.atomic import atomic_write_json
 
         atomic_write_json(args.json, {"run": path, "pushes": args.pushes, "rows": rows})
     return 0

@@ -188,7 +188,7 @@ def main(argv=None) -> int:
     for key, value in figures.items():
         print(f"{key:<{width}}  {value:.4g}" if isinstance(value, float) else f"{key:<{width}}  {value}")
     if args.json:
-        from torchrl_voila.data.atomic import atomic_write_json
+        from torchrl_voila.io.atomic import atomic_write_json
 
         atomic_write_json(args.json, figures)
     return 0

@@ -187,7 +187,7 @@ def main(argv=None) -> int:
               f"{'-' if ratio is None else f'{ratio:,.1f}'} | {'-' if raw is None else f'{raw:.2f}'} | "
               f"{'-' if syncs is None else f'{syncs:.1f}'} |")
     if args.json:
-        from torchrl_voila.data.atomic import atomic_write_json
+        from torchrl_voila.io.atomic import atomic_write_json
 
         atomic_write_json(args.json, {"config": vars(args), "rows": rows})
     return 1 if failed else 0

@@ -34,7 +34,7 @@ import time
 from pathlib import Path
 
 from torchrl_voila.cli.args import add_backend_arguments, backend_from_args, parse_key_values
-from torchrl_voila.data.atomic import atomic_write, atomic_write_json
+from torchrl_voila.io.atomic import atomic_write, atomic_write_json
 
 __all__ = ["configure", "run", "parse_key_values"]
 

@@ -93,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
     from torchrl_voila.cli.args import backend_from_args, build_model, check_output_file
     from torchrl_voila.cli.collect import parse_problem_args
     from torchrl_voila.envs.validation import check_budget
-    from torchrl_voila.data.atomic import atomic_write_json
+    from torchrl_voila.io.atomic import atomic_write_json
     from torchrl_voila.envs import LearnedPOMDPModel
     from torchrl_voila.envs.learned import INFERENCE_OPTIONS
     from torchrl_voila.trainers.evaluation import evaluate, summarize

@@ -1,5 +1,7 @@
-"""Offline data: random-policy collection into replay buffers on disk, spec codecs, atomic writes."""
-from torchrl_voila.data.atomic import atomic_torch_save, atomic_write, atomic_write_json
+"""Offline data: random-policy collection into replay buffers on disk, spec codecs.
+
+(Atomic file writes are :mod:`torchrl_voila.io.atomic`'s.)
+"""
 from torchrl_voila.data.codec import SpecCodec, StateCodecs, flatten_transitions, state_codecs
 from torchrl_voila.data.collection import (
     TransitionDataError,
@@ -14,9 +16,6 @@ __all__ = [
     "SpecCodec",
     "StateCodecs",
     "TransitionDataError",
-    "atomic_torch_save",
-    "atomic_write",
-    "atomic_write_json",
     "collect_transitions",
     "flatten_transitions",
     "load_transitions",
