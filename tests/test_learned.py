@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import pytest
 import torch
@@ -446,7 +447,17 @@ def test_accuracy_benchmark_ranks_with_the_exact_likelihood_and_runs_end_to_end(
     # an untrained likelihood ranks the true states no better than chance, far below the exact one
     assert figures["likelihood_auc_learned"] < 0.8 < figures["likelihood_auc_exact"]
     assert figures["transition_error_mean"] > 0 and figures["likelihood_candidates"] == 32
-    assert figures["hard_pairs"] <= 32 * 31  # ordered pairs of distinct candidates
+    # held-out states from the whole world: no two of 32 look alike, so no spurious-evidence figure
+    assert figures["hard_pairs"] == 0 and math.isnan(figures["spurious_evidence_nats"])
+    # states from the task's start (both floors, mirrored): with every transition a candidate, the
+    # hard pairs are those the exact likelihood separates by < 1 nat, whatever the candidates' order
+    step = task.step(TensorDict({"state": states, "action": actions}, [64]), generator=gen)
+    start_data = TensorDict({"state": states, "action": actions, "next": step["next"]}, [64])
+    exact_next = script.pair_scores(task.observation_log_prob, step["next", "state"], actions,
+                                    step["next", "observation"], 64)
+    hard = script.spurious_evidence(exact_next, exact_next)[1]
+    start_figures = script.evaluate_accuracy(tiny_model(), start_data, candidates=64, seed=0)
+    assert start_figures["hard_pairs"] == hard > 0 and start_figures["spurious_evidence_nats"] > 0
 
 
 def test_stalled_moves_counts_blocked_moves_and_ignores_no_op_actions():
