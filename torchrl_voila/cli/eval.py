@@ -79,7 +79,7 @@ def load_learned_model(path: str, problem: str, problem_kwargs: dict, device: st
                        inference_options: dict | None = None):
     """The learned model at ``path`` with ``problem`` as its task (a picklable factory's body).
 
-    ``inference_options`` override the saved :data:`~torchrl_voila.envs.learned.INFERENCE_OPTIONS`.
+    ``inference_options`` override the saved :data:`~torchrl_voila.envs.learned_persistence.INFERENCE_OPTIONS`.
     """
     from torchrl_voila.envs import LearnedPOMDPModel, make_model
 
@@ -95,7 +95,7 @@ def run(args: argparse.Namespace) -> int:
     from torchrl_voila.envs.validation import check_budget
     from torchrl_voila.io.atomic import atomic_write_json
     from torchrl_voila.envs import LearnedPOMDPModel
-    from torchrl_voila.envs.learned import INFERENCE_OPTIONS
+    from torchrl_voila.envs.learned_persistence import INFERENCE_OPTIONS
     from torchrl_voila.trainers.evaluation import evaluate, summarize
 
     try:
