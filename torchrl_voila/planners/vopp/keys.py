@@ -100,35 +100,37 @@ def table_find(table: KeyTable, keys: torch.Tensor) -> torch.Tensor:
     """
     num, width = keys.numel(), table.bucket_width
     rows = torch.cat(_buckets(keys, table.num_buckets))
-    # Both candidate buckets of every key: [2, N, width]; a key is stored in one slot at most
-    # (the two buckets may be the same one, hence a max rather than a sum).
-    match = table.slot_keys.index_select(0, rows).view(2, num, width) == keys.view(1, num, 1)
-    candidate_values = table.slot_values.index_select(0, rows).view(2, num, width)
-    # Stored values are >= 0, so (value + 1) * match is 0 exactly where the key is absent.
-    return (candidate_values + 1).mul_(match).amax(dim=(0, 2)).sub_(1)
+    # Both candidate buckets of every key, [2N, width]; a key is stored in one slot at most
+    # (the two buckets may be the same one, hence a max over the two below). Only the first
+    # matching slot's value is read (not both rows of values: half the memory traffic).
+    hit = (table.slot_keys.index_select(0, rows).view(2, num, width) == keys.view(1, num, 1)).view(2 * num, width)
+    slot = hit.view(torch.uint8).argmax(1)
+    found = hit.gather(1, slot.unsqueeze(1)).squeeze(1)
+    value = table.slot_values.view(-1).index_select(0, rows.mul_(width).add_(slot))
+    return value.masked_fill_(~found, EMPTY).view(2, num).amax(0)
 
 
 def table_insert(table: KeyTable, keys: torch.Tensor, values: torch.Tensor) -> bool:
     """Insert distinct, absent ``keys`` with ``values``; False (table unchanged) on overflow."""
     if keys.numel() == 0:
         return True
+    num, width = keys.numel(), table.bucket_width
     first, second = _buckets(keys, table.num_buckets)
     fill = table.bucket_fill
-    bucket = torch.where(fill[second] < fill[first], second, first)
+    bucket = torch.where(fill.index_select(0, second) < fill.index_select(0, first), second, first)
     # Rank of each key among the batch keys that chose the same bucket.
-    order = torch.argsort(bucket, stable=True)
-    sorted_bucket = bucket[order]
-    position = torch.arange(keys.numel(), device=keys.device)
-    is_start = torch.ones_like(sorted_bucket, dtype=torch.bool)
-    is_start[1:] = sorted_bucket[1:] != sorted_bucket[:-1]
-    group_start = torch.cummax(torch.where(is_start, position, 0), 0).values
-    rank = torch.empty_like(position)
-    rank[order] = position - group_start
-    slot = fill[bucket] + rank
-    if bool((slot >= table.bucket_width).any()):
+    sorted_bucket, order = torch.sort(bucket, stable=True)
+    position = torch.arange(num, device=keys.device)
+    is_start = torch.ones(num, dtype=torch.bool, device=keys.device)
+    torch.ne(sorted_bucket[1:], sorted_bucket[:-1], out=is_start[1:])
+    group_start = torch.cummax(position * is_start, 0).values
+    rank = torch.empty_like(position).index_copy_(0, order, position - group_start)
+    slot = fill.index_select(0, bucket).add_(rank)
+    if bool((slot >= width).any()):
         return False
-    table.slot_keys[bucket, slot] = keys
-    table.slot_values[bucket, slot] = values
+    flat = bucket.mul(width).add_(slot)
+    table.slot_keys.view(-1).index_copy_(0, flat, keys)
+    table.slot_values.view(-1).index_copy_(0, flat, values)
     fill.index_add_(0, bucket, torch.ones_like(bucket))
     return True
 
