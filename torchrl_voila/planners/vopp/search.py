@@ -354,6 +354,7 @@ def simulate(
                                                 alpha=widening_alpha, generator=generator)
             child = inverse = None
         else:
+            first_new_node = tree.num_nodes
             child, inverse, sim_child, created = _discrete_children(tree, model, alive_edge, observation, level + 1, eta)
 
         counted = None  # every simulation of this level counts, unless the tree ran out of nodes
@@ -404,17 +405,28 @@ def simulate(
 
         # Who goes on, and from which state.
         go_on = None  # positions among the live simulations
+        next_nodes = child  # the distinct nodes the simulations that go on stand on
         if single_expansion and created is not None:
             # A simulation that created a node ends there with a leaf value (one new node per
             # simulation and iteration); the others go on.
             stop = created.nonzero().squeeze(1)
             if stop.numel():
-                stop_rows = stop if alive is None else alive.index_select(0, stop)
-                _add_leaf_values(tree, model, sim_child.index_select(0, stop), take_rows(next_state, stop_rows),
-                                 level, generator,
-                                 value=None if arrived_value is None else arrived_value.index_select(0, stop))
+                if arrived_value is None:  # their states are copied only to be valued
+                    stop_rows = stop if alive is None else alive.index_select(0, stop)
+                    stop_state, stop_value = take_rows(next_state, stop_rows), None
+                else:  # already valued on arrival (the leaf bound)
+                    stop_state, stop_value = None, arrived_value.index_select(0, stop)
+                _add_leaf_values(tree, model, sim_child.index_select(0, stop), stop_state, level, generator,
+                                 value=stop_value)
                 go_on = (~created).nonzero().squeeze(1)
                 inverse = inverse.index_select(0, go_on)
+                if not widening:
+                    # Only the children found (not created) in this level still hold a
+                    # simulation: the next level works on those alone (new nodes have no edges,
+                    # so the action sampling's sums are unchanged).
+                    found = child < first_new_node
+                    inverse = (torch.cumsum(found, 0) - 1).index_select(0, inverse)
+                    next_nodes = child.index_select(0, found.nonzero().squeeze(1))
         rows = alive
         if source is not None:  # widening: continue from the resampled states
             source = source if go_on is None else source.index_select(0, go_on)
@@ -430,7 +442,7 @@ def simulate(
         state_value = None
         if arrived_value is not None and source is None:
             state_value = arrived_value if go_on is None else arrived_value.index_select(0, go_on)
-        nodes, group = child, inverse
+        nodes, group = next_nodes, inverse
     record.depth_reached = level
     if deadline is not None and level == 1:  # the search stopped after its first level
         if synchronize is not None:
