@@ -233,20 +233,38 @@ def _observation_keys(model, observation, base: int) -> torch.Tensor:
     return keys
 
 
-def _discrete_children(tree, model, edge, observation, depth, eta):
-    """Find-or-insert the children ``edge * K + observation_key``; -1 where the tree is full."""
+def _discrete_children(tree, model, edge, observation, depth, eta, first_new_edge=None):
+    """Find-or-insert the children ``edge * K + observation_key``; -1 where the tree is full.
+
+    Returns ``(child, inverse, sim_child, created, refused)``: the distinct children (sorted by
+    key), each simulation's position among them and its child, whether it created it (None
+    when no node was created), and whether some child was refused (known on the host: no
+    device read is needed to tell whether ``sim_child`` holds a -1).
+
+    Edges ``>= first_new_edge`` were created in this level and have no child yet: their keys
+    (a suffix of the sorted keys, new edges having the largest ids) skip the hash lookup.
+    """
     base = tree.observation_base
     keys, inverse = torch.unique(edge * base + _observation_keys(model, observation, base), return_inverse=True)
-    child = find_children(tree, keys)
+    if first_new_edge is None or tree.dense_children:
+        child = find_children(tree, keys)
+    else:
+        num_old = int(torch.searchsorted(keys, first_new_edge * base))
+        child = torch.full_like(keys, -1)
+        if num_old:
+            child[:num_old] = find_children(tree, keys[:num_old])
     missing = (child < 0).nonzero().squeeze(1)
     first_new_node = tree.num_nodes
+    refused = False  # whether some key got no node (the tree is full)
     if missing.numel():
-        created = missing[: reserve_nodes(tree, missing.numel())]
+        granted = reserve_nodes(tree, missing.numel())
+        refused = granted < missing.numel()
+        created = missing[:granted]
         child.index_copy_(0, created, add_nodes(tree, keys.index_select(0, created) // base,
                                                 keys.index_select(0, created), depth, eta))
     sim_child = child.index_select(0, inverse)
     created = sim_child >= first_new_node if missing.numel() else None
-    return child, inverse, sim_child, created
+    return child, inverse, sim_child, created, refused
 
 
 def simulate(
@@ -313,6 +331,7 @@ def simulate(
             action, edge = sample_actions(tree, nodes, group, eta, generator)
 
         # New edges for the actions sampled outside the nodes' blocks.
+        first_new_edge = tree.num_edges
         new = (edge < 0).nonzero().squeeze(1)
         if new.numel():
             keys, inverse = torch.unique(sim_node.index_select(0, new) * num_actions + action.index_select(0, new),
@@ -353,12 +372,14 @@ def simulate(
             sim_child, created = widen_children(tree, alive_edge, observation, level + 1, eta=eta, k=widening_k,
                                                 alpha=widening_alpha, generator=generator)
             child = inverse = None
+            refused = True  # widening tells only through its -1s
         else:
             first_new_node = tree.num_nodes
-            child, inverse, sim_child, created = _discrete_children(tree, model, alive_edge, observation, level + 1, eta)
+            child, inverse, sim_child, created, refused = _discrete_children(
+                tree, model, alive_edge, observation, level + 1, eta, first_new_edge)
 
         counted = None  # every simulation of this level counts, unless the tree ran out of nodes
-        if bool((sim_child < 0).any()):  # nodes full: undo these steps, stop at the node
+        if refused and bool((sim_child < 0).any()):  # nodes full: undo these steps, stop at the node
             if alive is None:
                 alive = torch.arange(num_sims, device=device)
             accepted = sim_child >= 0
@@ -426,7 +447,10 @@ def simulate(
                     # so the action sampling's sums are unchanged).
                     found = child < first_new_node
                     inverse = (torch.cumsum(found, 0) - 1).index_select(0, inverse)
-                    next_nodes = child.index_select(0, found.nonzero().squeeze(1))
+                    # How many were found is known on the host (the others are this level's new
+                    # nodes): a fixed-size nonzero, no device read.
+                    num_found = child.numel() - (tree.num_nodes - first_new_node)
+                    next_nodes = child.index_select(0, torch.nonzero_static(found, size=num_found).squeeze(1))
         rows = alive
         if source is not None:  # widening: continue from the resampled states
             source = source if go_on is None else source.index_select(0, go_on)
