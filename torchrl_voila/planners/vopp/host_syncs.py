@@ -27,6 +27,8 @@ import functools
 
 import torch
 
+from torchrl_voila.planners.vopp import sorting
+
 __all__ = ["HostSyncCounter"]
 
 # (owner, attribute, kind): calls that make the host wait for a device result.
@@ -45,6 +47,8 @@ _SYNCING_CALLS = (
     (torch, "masked_select", "masked_select"),
     (torch.Tensor, "masked_select", "masked_select"),
     (torch, "repeat_interleave", "repeat_interleave"),
+    # The search's own unique (numpy on the CPU, where torch.unique is never called).
+    (sorting, "unique_inverse", "unique"),
 )
 
 

@@ -20,6 +20,8 @@ from __future__ import annotations
 import torch
 from tensordict import tensorclass
 
+from torchrl_voila.planners.vopp import sorting
+
 __all__ = [
     "EMPTY",
     "KeyTable",
@@ -119,7 +121,7 @@ def table_insert(table: KeyTable, keys: torch.Tensor, values: torch.Tensor) -> b
     fill = table.bucket_fill
     bucket = torch.where(fill.index_select(0, second) < fill.index_select(0, first), second, first)
     # Rank of each key among the batch keys that chose the same bucket.
-    sorted_bucket, order = torch.sort(bucket, stable=True)
+    sorted_bucket, order = sorting.stable_sort(bucket, table.num_buckets)
     position = torch.arange(num, device=keys.device)
     is_start = torch.ones(num, dtype=torch.bool, device=keys.device)
     torch.ne(sorted_bucket[1:], sorted_bucket[:-1], out=is_start[1:])

@@ -33,6 +33,7 @@ import torch
 from tensordict import TensorDictBase
 
 from torchrl_voila.envs.validation import POMDPInputError
+from torchrl_voila.planners.vopp import sorting
 from torchrl_voila.planners.vopp.tree import (
     VOPPTree,
     add_edges,
@@ -245,7 +246,7 @@ def _discrete_children(tree, model, edge, observation, depth, eta, first_new_edg
     (a suffix of the sorted keys, new edges having the largest ids) skip the hash lookup.
     """
     base = tree.observation_base
-    keys, inverse = torch.unique(edge * base + _observation_keys(model, observation, base), return_inverse=True)
+    keys, inverse = sorting.unique_inverse(edge * base + _observation_keys(model, observation, base))
     if first_new_edge is None or tree.dense_children:
         child = find_children(tree, keys)
     else:
@@ -334,8 +335,8 @@ def simulate(
         first_new_edge = tree.num_edges
         new = (edge < 0).nonzero().squeeze(1)
         if new.numel():
-            keys, inverse = torch.unique(sim_node.index_select(0, new) * num_actions + action.index_select(0, new),
-                                         return_inverse=True)
+            keys, inverse = sorting.unique_inverse(sim_node.index_select(0, new) * num_actions
+                                                   + action.index_select(0, new))
             granted = reserve_edges(tree, keys.numel())
             key_node = keys[:granted] // num_actions
             ids = add_edges(tree, key_node, keys[:granted] - key_node * num_actions,

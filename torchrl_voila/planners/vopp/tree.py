@@ -45,6 +45,7 @@ import torch
 from tensordict import tensorclass
 
 from torchrl_voila.planners.vopp.keys import KeyTable, empty_table, insert_or_grow, table_find
+from torchrl_voila.planners.vopp import sorting
 
 __all__ = [
     "DENSE_OBSERVATIONS",
@@ -409,7 +410,7 @@ def add_edges(tree: VOPPTree, node: torch.Tensor, action: torch.Tensor, node_pre
         num_actions = tree.num_actions
         merged_key = torch.cat([tree.edge_node.index_select(0, old_edges) * num_actions
                                 + tree.edge_action.index_select(0, old_edges), node * num_actions + action])
-        merged_edge = torch.cat([old_edges, ids]).index_select(0, torch.sort(merged_key).indices)
+        merged_edge = torch.cat([old_edges, ids]).index_select(0, sorting.argsort_distinct(merged_key))
     else:  # fresh nodes only: the new edges are already in (node, action) order
         merged_edge = ids
     slot = _reserve_slots(tree, merged_edge.numel())
