@@ -32,6 +32,10 @@ SECTIONS = {
     "torchrl_voila.planners.vopp.planner": ("simulate", "backup_tree"),
     "torchrl_voila.planners.vopp.search": ("sample_actions", "_discrete_children", "take_rows", "_leaf_values",
                                            "root_edges", "add_edges", "allocate_root_actions"),
+    # inside the children lookup (and the new edges, for the unique): the hash find and insert
+    "torchrl_voila.planners.vopp.tree": ("table_find",),
+    "torchrl_voila.planners.vopp.keys": ("table_insert",),
+    "torchrl_voila.planners.vopp.sorting": ("unique_inverse",),
 }
 
 
