@@ -21,12 +21,19 @@ the same random policy as ``voila collect``, then reports:
   log-ratio. The filter multiplies these ratios step after step, so a few nats per step
   become a confident belief in the wrong state (FloorPositioning's mirrored floors).
 
+* per state leaf, the exact-match rate of ``f_T(s, a)`` (at the model's transition temperature)
+  with the recorded ``s'``, on the rows where the data changes that leaf and on those where it
+  does not (:func:`leaf_change_accuracy`): a rare change, such as RockSample's SAMPLE turning a
+  good rock bad in 0.4 % of the rows, is invisible in a mean error. For a model of discrete
+  observations (ids, a categorical observation model) only these figures are reported.
+
 The likelihood figures are those of ``l`` as trained: the model is loaded with
 ``likelihood_exponent=1`` (the filter's tempering ``beta`` would scale the nats by ``beta``
 and leave the rankings alone).
 
     python benchmarks/learned_model_accuracy.py --run runs/fp
     python benchmarks/learned_model_accuracy.py --run runs/fp/learned_model.pt --transitions 5000 --json acc.json
+    python benchmarks/learned_model_accuracy.py --run runs/rs --data data/rs   # per leaf, on a data set
 """
 from __future__ import annotations
 
@@ -39,7 +46,7 @@ from pathlib import Path
 import torch
 
 from torchrl_voila.data import collect_transitions, load_transitions
-from torchrl_voila.envs import LearnedPOMDPModel
+from torchrl_voila.envs import LearnedDiscreteObservationModel, LearnedPOMDPModel
 
 
 def pair_scores(log_likelihood, states, actions, observations, candidates: int) -> torch.Tensor:
@@ -106,6 +113,53 @@ def stalled_moves(state, next_state, learned_next, action) -> dict:
     }
 
 
+@torch.no_grad()
+def leaf_change_accuracy(model: LearnedPOMDPModel, data, *, seed: int, chunk: int = 8192) -> dict:
+    """Per state leaf: rows where the data changes it, and ``f_T``'s exact-match rate there and elsewhere.
+
+    ``f_T(s, a)`` is drawn once per row (at ``model.transition_temperature``); a leaf matches
+    when every element equals the recorded ``s'``. Returns ``{"leaf/<key>/changed": count,
+    "leaf/<key>/exact_changed": rate, "leaf/<key>/exact_unchanged": rate}`` (NaN without such rows).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_voila.envs import LearnedPOMDPModel, make_model
+        >>> class Stay(LearnedPOMDPModel):          # a "learned" model that never moves the tiger
+        ...     def _transition(self, state, action, generator):
+        ...         return state.clone()
+        >>> from torchrl_voila.modules import Generator, LikelihoodModel
+        >>> task = make_model("tiger")
+        >>> model = Stay(task, Generator(2, 2, 3, hidden_dim=8), Generator(2, 2, 3, hidden_dim=8),
+        ...              LikelihoodModel(2, 3, 2, hidden_dim=8))
+        >>> state = TensorDict({"tiger": torch.tensor([0, 1, 0, 1])}, [4])
+        >>> data = TensorDict({"state": state, "action": torch.zeros(4, dtype=torch.long),
+        ...                    "next": {"state": TensorDict({"tiger": torch.tensor([0, 1, 1, 0])}, [4])}}, [4])
+        >>> leaf_change_accuracy(model, data, seed=0)
+        {'leaf/tiger/changed': 2, 'leaf/tiger/exact_changed': 0.0, 'leaf/tiger/exact_unchanged': 1.0}
+    """
+    gen = torch.Generator().manual_seed(seed)
+    keys = list(model.target_codec.keys)
+    changed = {key: [] for key in keys}
+    exact = {key: [] for key in keys}
+    n = data.batch_size[0]
+    for start in range(0, n, chunk):
+        part = data[start : start + chunk]
+        state, recorded = part["state"], part["next", "state"]
+        learned = model._transition(state, part["action"].reshape(-1).long(), gen)
+        for key in keys:
+            changed[key].append((recorded.get(key) != state.get(key)).reshape(len(part), -1).any(-1))
+            exact[key].append((learned.get(key) == recorded.get(key)).reshape(len(part), -1).all(-1))
+    out = {}
+    for key in keys:
+        moved, right = torch.cat(changed[key]), torch.cat(exact[key])
+        name = "/".join(key) if isinstance(key, tuple) else key
+        out[f"leaf/{name}/changed"] = int(moved.sum())
+        out[f"leaf/{name}/exact_changed"] = float(right[moved].float().mean()) if moved.any() else float("nan")
+        out[f"leaf/{name}/exact_unchanged"] = float(right[~moved].float().mean()) if (~moved).any() else float("nan")
+    return out
+
+
 def evaluate_accuracy(model: LearnedPOMDPModel, data, *, candidates: int, seed: int) -> dict:
     """The figures of the module docstring for ``model`` on the held-out ``data``."""
     task = model.task_model
@@ -164,6 +218,9 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=12345, help="seed of the held-out data (not the training seed)")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--json", default=None, help="also write the figures to this file")
+    parser.add_argument("--data", default=None,
+                        help="measure on this data set of `voila collect` (e.g. the training data) instead of fresh "
+                             "held-out transitions")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     path = Path(args.run)
@@ -177,12 +234,18 @@ def main(argv=None) -> int:
         print(f"learned_model_accuracy: {path} records no problem", file=sys.stderr)
         return 2
     with tempfile.TemporaryDirectory() as scratch, torch.no_grad():
-        collect_transitions(problem["name"], args.transitions, Path(scratch) / "data",
-                            problem_kwargs=problem.get("kwargs", {}), seed=args.seed, progress=False, verbose=False)
-        buffer = load_transitions(Path(scratch) / "data")
+        folder = Path(args.data) if args.data else Path(scratch) / "data"
+        if not args.data:
+            collect_transitions(problem["name"], args.transitions, folder, problem_kwargs=problem.get("kwargs", {}),
+                                seed=args.seed, progress=False, verbose=False)
+        buffer = load_transitions(folder)
         data = buffer[:]
         data = data.to_tensordict() if hasattr(data, "to_tensordict") else data
-        figures = evaluate_accuracy(model, data, candidates=args.candidates, seed=args.seed)
+        figures = {"data": str(folder) if args.data else f"held out (seed {args.seed})",
+                   "transitions": data.batch_size[0], "transition_temperature": model.transition_temperature}
+        if not isinstance(model, LearnedDiscreteObservationModel):  # f_Z and l of a continuous observation model
+            figures.update(evaluate_accuracy(model, data, candidates=args.candidates, seed=args.seed))
+        figures.update(leaf_change_accuracy(model, data, seed=args.seed))
     figures = {"model": str(path), "problem": problem["name"], **figures}
     width = max(map(len, figures))
     for key, value in figures.items():

@@ -17,7 +17,7 @@ import dataclasses
 
 __all__ = ["configure", "run", "config_from_args"]
 
-_STAGE_CHOICES = ("all", "autoencoder", "diffusion", "distill", "likelihood")
+_STAGE_CHOICES = ("all", "autoencoder", "diffusion", "distill", "likelihood", "transition")
 _STAGE_STEPS = _STAGE_CHOICES[1:]
 
 
@@ -33,7 +33,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     for stage in _STAGE_STEPS:
         parser.add_argument(f"--{stage}-steps", type=int, default=None,
                             help=f"steps of the {stage} stage (default {getattr(defaults, f'{stage}_steps')})"
-                                 + (" (image observations only)" if stage == "autoencoder" else ""))
+                                 + {"autoencoder": " (image observations only)",
+                                    "transition": " (a categorical transition model only)"}.get(stage, ""))
     for field, kind in (("batch_size", int), ("likelihood_batch_size", int), ("likelihood_cluster_size", int),
                         ("likelihood_neighbour_pool", int), ("likelihood_fourier_features", int),
                         ("likelihood_fourier_scale", float), ("likelihood_ensemble", int),
@@ -43,7 +44,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         ("hidden_dim", int), ("num_layers", int), ("num_ode_steps", int),
                         ("distill_noise_draws", int), ("checkpoint_every", int), ("log_every", int),
                         ("seed", int), ("autoencoder_batch_size", int), ("latent_dim", int),
-                        ("autoencoder_channels", str), ("observation_model", str)):
+                        ("autoencoder_channels", str), ("observation_model", str),
+                        ("transition_model", str), ("transition_change_share", float)):
         default = getattr(defaults, field)
         shown = ",".join(map(str, default)) if isinstance(default, tuple) else default  # channels: "32,64,128"
         parser.add_argument("--" + field.replace("_", "-"), type=kind, default=None, help=f"default {shown}")

@@ -18,6 +18,13 @@ splits a vector back. The kind of a leaf comes from its spec:
 * **continuous** (every other leaf): the value itself; decoding projects it into bounded specs
   (a learned sample may overshoot a wall) and rounds integer leaves.
 
+A codec whose leaves are all *discrete* also has a class layout (:meth:`SpecCodec.class_layout`):
+each element of a leaf is one categorical variable (a cell id: ``n`` classes; a bit, or a bit of
+a bit mask: 2; a one-hot row: its width; a bounded integer such as MARS's coordinates: its
+``high - low + 1`` values), and :meth:`SpecCodec.encode_classes` / :meth:`SpecCodec.decode_classes`
+map a TensorDict to the class index of every element and back. That is what a categorical
+transition head (:class:`~torchrl_voila.modules.TransitionClassifier`) predicts.
+
 :func:`state_codecs` builds the two codecs a learned transition needs from a model's leaf
 declarations (:attr:`~torchrl_voila.envs.model.POMDPModel.state_leaf_roles`): the network
 *input* (dynamic leaves, then static ones; derived leaves are left out) and the *target*
@@ -32,10 +39,12 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Categorical, Composite, OneHot, TensorSpec
 
-__all__ = ["SpecCodec", "StateCodecs", "flatten_transitions", "state_codecs"]
+__all__ = ["ClassLayout", "SpecCodec", "StateCodecs", "flatten_transitions", "state_codecs"]
 
 #: the roles a problem may declare for a state leaf (every other leaf is dynamic: learned)
 LEAF_ROLES = ("static", "derived")
+#: the most values a bounded integer leaf may take to count as discrete (a class per value)
+MAX_INTEGER_CLASSES = 4096
 
 
 def _leaf_kind(key, leaf: TensorSpec, bitmasks: Mapping) -> tuple[str, int]:
@@ -53,6 +62,31 @@ def _leaf_kind(key, leaf: TensorSpec, bitmasks: Mapping) -> tuple[str, int]:
     if type(leaf) is Categorical and not leaf.dtype.is_floating_point:  # not MultiCategorical: numeric
         return "categorical", int(leaf.space.n)
     return "continuous", 1
+
+
+class ClassLayout(NamedTuple):
+    """The categorical variables of a discrete codec (:meth:`SpecCodec.class_layout`), in vector order."""
+
+    #: classes of each element (one entry per categorical variable)
+    num_classes: tuple
+    #: elements of each leaf, in the codec's leaf order (they sum to ``len(num_classes)``)
+    leaf_sizes: tuple
+    #: the codec's leaf keys, one per entry of ``leaf_sizes``
+    keys: tuple
+
+
+def _integer_range(leaf: TensorSpec) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """``(low, high)`` of a bounded integer leaf with at most :data:`MAX_INTEGER_CLASSES` values per element."""
+    space = getattr(leaf, "space", None)
+    low, high = getattr(space, "low", None), getattr(space, "high", None)
+    if leaf.dtype.is_floating_point or leaf.dtype == torch.bool or low is None or high is None:
+        return None
+    low, high = torch.as_tensor(low).expand(leaf.shape), torch.as_tensor(high).expand(leaf.shape)
+    if not (torch.isfinite(low.double()).all() and torch.isfinite(high.double()).all()):
+        return None
+    if int((high - low).max()) + 1 > MAX_INTEGER_CLASSES:
+        return None
+    return low.long(), high.long()
 
 
 class SpecCodec:
@@ -107,6 +141,111 @@ class SpecCodec:
         self.kinds = [_leaf_kind(key, leaf, bitmasks) for key, leaf in self.leaves]
         self.sizes = [max(1, math.prod(leaf.shape)) * width for (_, leaf), (_, width) in zip(self.leaves, self.kinds)]
         self.dim = sum(self.sizes)
+        #: per leaf, ``(elements, classes per element [elements], offset per element [elements])``
+        #: of its class layout, or ``None`` for a continuous leaf (see :meth:`class_layout`)
+        self._classes = [self._leaf_classes(leaf, kind, width) for (_, leaf), (kind, width) in
+                         zip(self.leaves, self.kinds)]
+
+    @staticmethod
+    def _leaf_classes(leaf: TensorSpec, kind: str, width: int):
+        elements = max(1, math.prod(leaf.shape))
+        if kind in ("categorical", "bits", "bitmask"):
+            count = elements * (width if kind == "bitmask" else 1)
+            classes = width if kind == "categorical" else 2
+            return count, torch.full((count,), classes, dtype=torch.long), torch.zeros(count, dtype=torch.long)
+        if kind == "onehot":
+            count = max(1, math.prod(leaf.shape[:-1]))
+            return count, torch.full((count,), int(leaf.shape[-1]), dtype=torch.long), torch.zeros(count,
+                                                                                                    dtype=torch.long)
+        bounds = _integer_range(leaf)
+        if bounds is None:
+            return None
+        low, high = (bound.reshape(elements).cpu() for bound in bounds)
+        return elements, high - low + 1, low
+
+    @property
+    def is_discrete(self) -> bool:
+        """Every leaf is a categorical variable per element (see :meth:`class_layout`)."""
+        return all(info is not None for info in self._classes)
+
+    @property
+    def continuous_keys(self) -> list:
+        """The leaves without a class layout (floating point, unbounded or too wide integers)."""
+        return [key for (key, _), info in zip(self.leaves, self._classes) if info is None]
+
+    def class_layout(self) -> ClassLayout:
+        """Each leaf element as one categorical variable (the module docstring); raises
+        ``ValueError`` naming the continuous leaves of a codec that is not :attr:`is_discrete`.
+
+        Examples:
+            >>> import torch
+            >>> from torchrl.data import Binary, Bounded, Categorical, Composite
+            >>> spec = Composite(cell=Categorical(5, shape=()), bits=Binary(n=3, shape=(3,)),
+            ...                  x=Bounded(-1, 4, shape=(2,), dtype=torch.int16))
+            >>> layout = SpecCodec(spec).class_layout()
+            >>> layout.num_classes, layout.leaf_sizes
+            ((5, 2, 2, 2, 6, 6), (1, 3, 2))
+            >>> state = spec.rand((4,))
+            >>> classes = SpecCodec(spec).encode_classes(state)
+            >>> classes.shape, int(classes[:, 4:].min()) >= 0   # x = -1 is class 0
+            (torch.Size([4, 6]), True)
+            >>> back = SpecCodec(spec).decode_classes(classes)
+            >>> all(bool((back[k] == state[k]).all()) for k in ("cell", "bits", "x"))
+            True
+        """
+        if not self.is_discrete:
+            raise ValueError(f"SpecCodec.class_layout: leaves {self.continuous_keys} are continuous (not categorical, "
+                             f"bits, one-hot, or integers bounded to at most {MAX_INTEGER_CLASSES} values)")
+        return ClassLayout(
+            num_classes=tuple(int(c) for _, classes, _ in self._classes for c in classes.tolist()),
+            leaf_sizes=tuple(int(count) for count, _, _ in self._classes),
+            keys=tuple(self.keys),
+        )
+
+    def encode_classes(self, value: TensorDictBase) -> torch.Tensor:
+        """``int64[*batch, E]``: the class index of every element (:meth:`class_layout`) of ``value``."""
+        self.class_layout()  # the check, with its message
+        parts = []
+        for (key, leaf), (kind, width), (count, _, offset) in zip(self.leaves, self.kinds, self._classes):
+            tensor = value if key is None else value.get(key)
+            batch = tensor.shape[: tensor.ndim - len(leaf.shape)]
+            if kind == "onehot":
+                flat = tensor.reshape(*batch, count, leaf.shape[-1]).argmax(-1)
+            else:
+                flat = tensor.reshape(*batch, math.prod(leaf.shape)).long()
+                if kind == "bitmask":
+                    flat = (flat.unsqueeze(-1) >> torch.arange(width, device=flat.device)) & 1
+                    flat = flat.reshape(*batch, count)
+                elif kind not in ("categorical", "bits"):
+                    flat = flat - offset.to(flat.device)
+            parts.append(flat.long())
+        return torch.cat(parts, dim=-1) if len(parts) > 1 else parts[0]
+
+    def decode_classes(self, classes: torch.Tensor) -> TensorDict | torch.Tensor:
+        """Inverse of :meth:`encode_classes`: a TensorDict (a tensor for a non-composite spec)."""
+        layout = self.class_layout()
+        if classes.shape[-1] != len(layout.num_classes):
+            raise ValueError(f"SpecCodec.decode_classes: last dim {classes.shape[-1]}, expected "
+                             f"{len(layout.num_classes)} elements")
+        batch = classes.shape[:-1]
+        out = {}
+        for (key, leaf), (kind, width), (_, _, offset), part in zip(
+                self.leaves, self.kinds, self._classes, classes.split(list(layout.leaf_sizes), dim=-1)):
+            part = part.long()
+            if kind == "onehot":
+                tensor = torch.nn.functional.one_hot(part, leaf.shape[-1]).reshape(*batch, *leaf.shape)
+            elif kind == "bitmask":
+                bits = part.reshape(*batch, *leaf.shape, width)
+                tensor = (bits << torch.arange(width, device=part.device)).sum(-1)
+            else:
+                if kind not in ("categorical", "bits"):
+                    part = part + offset.to(part.device)
+                tensor = part.reshape(*batch, *leaf.shape)
+            tensor = tensor.to(leaf.dtype)
+            if key is None:
+                return tensor
+            out[key] = tensor
+        return _leaves_to_tensordict(out, batch, classes.device)
 
     @property
     def keys(self) -> list:
@@ -172,13 +311,18 @@ class SpecCodec:
             if key is None:
                 return tensor
             out[key] = tensor
-        td = TensorDict({}, batch_size=batch, device=vector.device)
-        for key, tensor in out.items():
-            td.set(key, tensor)
-        return td
+        return _leaves_to_tensordict(out, batch, vector.device)
 
     def __repr__(self) -> str:
         return f"SpecCodec(dim={self.dim}, keys={self.keys})"
+
+
+def _leaves_to_tensordict(leaves: dict, batch, device) -> TensorDict:
+    """A TensorDict of ``batch`` from ``{key: tensor}`` (nested keys set as nested entries)."""
+    td = TensorDict({}, batch_size=batch, device=device)
+    for key, tensor in leaves.items():
+        td.set(key, tensor)
+    return td
 
 
 def _clamp_to_space(tensor: torch.Tensor, leaf: TensorSpec) -> torch.Tensor:

@@ -24,6 +24,9 @@ training data, which live in their ``state_dict`` and hence in :meth:`LearnedPOM
 file. Only the task's *dynamic* state leaves are learned (:func:`~torchrl_voila.data.state_codecs`):
 ``f_T`` samples them, the *static* ones (maps, rock positions) are copied from ``s`` and the
 *derived* ones are recomputed by the task (:meth:`~torchrl_voila.envs.model.POMDPModel.derive_state`).
+Where every dynamic leaf is discrete, ``f_T`` may instead be a categorical head
+(:class:`~torchrl_voila.modules.TransitionClassifier`): one softmax per leaf element, drawn by
+Gumbel-max with the noise scaled by ``transition_temperature`` (0: the most likely ``s'``).
 
 How the networks weigh and move particles (the tempered likelihood, the observation check,
 the Metropolis rejuvenation) is in :mod:`~torchrl_voila.envs.learned_inference`, and how the
@@ -42,6 +45,7 @@ from torchrl_voila.envs.learned_inference import LearnedInference
 from torchrl_voila.envs.learned_persistence import INFERENCE_OPTIONS, NETWORK_CLASSES, LearnedPersistence
 from torchrl_voila.envs.model import POMDPModel
 from torchrl_voila.modules.noise import draw_normal
+from torchrl_voila.modules.transition_classifier import TransitionClassifier
 
 # INFERENCE_OPTIONS and NETWORK_CLASSES live in envs.learned_persistence; re-exported here
 __all__ = ["LearnedPOMDPModel", "INFERENCE_OPTIONS", "NETWORK_CLASSES", "latent_observation_spec"]
@@ -70,6 +74,9 @@ class LearnedPOMDPModel(LearnedInference, LearnedPersistence, POMDPModel):
             vectors in data units (e.g. :class:`~torchrl_voila.modules.Generator`), or
             ``-> s' - s`` with ``transition_residual=True``; its sample is the encoding of the
             dynamic leaves (:attr:`target_codec`, a prefix of :attr:`state_codec`'s vector).
+            Or a :class:`~torchrl_voila.modules.TransitionClassifier` over the class layout of
+            those leaves (every one discrete): their classes are drawn, and ``transition_residual``
+            does not apply.
         observation_generator: ``f_Z``, ``f(cond=s', action, noise) -> o``.
         likelihood: ``l(s', a, o) -> logit[N]`` (e.g. :class:`~torchrl_voila.modules.LikelihoodModel`).
         observation_encoder: for a task with image observations, the frozen
@@ -178,6 +185,8 @@ class LearnedPOMDPModel(LearnedInference, LearnedPersistence, POMDPModel):
         self.deterministic_dynamics = bool(self.task_model.deterministic_dynamics)
         self._build_codecs()
         self.transition_generator = transition_generator.to(device).eval()
+        #: ``f_T`` is a categorical head over the dynamic leaves' classes (not a generator of their encoding)
+        self.categorical_transition = isinstance(transition_generator, TransitionClassifier)
         self.observation_generator = observation_generator.to(device).eval()
         self.likelihood = likelihood.to(device).eval()
         for net in (self.transition_generator, self.observation_generator, self.likelihood):
@@ -230,6 +239,16 @@ class LearnedPOMDPModel(LearnedInference, LearnedPersistence, POMDPModel):
                         f"{self.task_model.name} needs {dim} (state dim {self.state_codec.dim}, "
                         f"learned-leaf dim {self.target_codec.dim}, observation dim {self.observation_codec.dim})"
                     )
+        if self.categorical_transition:
+            layout = self.target_codec.class_layout() if self.target_codec.is_discrete else None
+            head = self.transition_generator
+            if layout is None or tuple(head.num_classes) != layout.num_classes or head.state_dim != self.state_codec.dim:
+                raise ValueError(
+                    f"LearnedPOMDPModel: the TransitionClassifier reads states of {head.state_dim} features and "
+                    f"predicts classes {list(head.num_classes)}, but {self.task_model.name} has {self.state_codec.dim} "
+                    + (f"and the classes {list(layout.num_classes)} ({', '.join(map(str, layout.keys))})" if layout
+                       else f"and continuous dynamic leaves {self.target_codec.continuous_keys}")
+                )
         num_actions = getattr(self.transition_generator, "num_actions", self.num_actions)
         if num_actions != self.num_actions:
             raise ValueError(f"LearnedPOMDPModel: networks take {num_actions} actions, the task has {self.num_actions}")
@@ -304,6 +323,10 @@ class LearnedPOMDPModel(LearnedInference, LearnedPersistence, POMDPModel):
         """``s' = f_T(s, a, tau * omega_T)`` for flat rows ``[N]`` (no observation drawn)."""
         n = action.shape[0]
         state_vector = self.state_codec.encode(state)
+        if self.categorical_transition:  # the classes of every dynamic leaf element, Gumbel noise scaled by tau
+            classes = self.transition_generator.sample(state_vector, action, temperature=self.transition_temperature,
+                                                       generator=generator)
+            return self._complete_state(state, self.target_codec.decode_classes(classes))
         omega_t = self._noise(n, self.target_codec.dim, generator)
         if self.transition_temperature != 1.0:
             omega_t = omega_t * self.transition_temperature
@@ -356,9 +379,13 @@ class LearnedPOMDPModel(LearnedInference, LearnedPersistence, POMDPModel):
         return out
 
     def _next_state(self, state, target_vector: torch.Tensor):
-        """``s'`` from an encoding of its dynamic leaves: decoded into the spec, static leaves
-        copied from ``s`` (bitwise: never learned), derived ones recomputed by the task."""
-        next_state = self.target_codec.decode(target_vector)
+        """``s'`` from an encoding of its dynamic leaves: decoded into the spec, then completed
+        (:meth:`_complete_state`)."""
+        return self._complete_state(state, self.target_codec.decode(target_vector))
+
+    def _complete_state(self, state, next_state):
+        """``s'`` from its dynamic leaves ``next_state``: static leaves copied from ``s`` (bitwise:
+        never learned), derived ones recomputed by the task."""
         for key in self.static_keys:
             next_state.set(key, state.get(key))
         if self.derived_keys:

@@ -45,7 +45,7 @@ INFERENCE_OPTIONS = ("rejuvenation_scale", "likelihood_exponent", "observation_c
 #: The only classes a saved model's networks may be built from (looked up in
 #: :data:`NETWORK_PACKAGE` by name, never imported from a path the file names).
 NETWORK_CLASSES = ("Generator", "Denoiser", "LikelihoodModel", "LikelihoodEnsemble", "ImageEncoder",
-                   "ObservationClassifier")
+                   "ObservationClassifier", "TransitionClassifier")
 NETWORK_PACKAGE = "torchrl_voila.modules"
 #: the checkpoint kind of a learned model's file
 MODEL_KIND = "learned_model"

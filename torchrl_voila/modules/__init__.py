@@ -18,6 +18,7 @@ from torchrl_voila.modules.networks import (
 from torchrl_voila.modules.diffusion import NoiseSchedule, ode_sample
 from torchrl_voila.modules.autoencoder import ImageAutoencoder, ImageDecoder, ImageEncoder
 from torchrl_voila.modules.observation_classifier import ObservationClassifier
+from torchrl_voila.modules.transition_classifier import TransitionClassifier
 
 __all__ = [
     "ConditionalMLP",
@@ -31,6 +32,7 @@ __all__ = [
     "LikelihoodModel",
     "NoiseSchedule",
     "ObservationClassifier",
+    "TransitionClassifier",
     "ode_sample",
     "sinusoidal_embedding",
     "BeliefPolicy",

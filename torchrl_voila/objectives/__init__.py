@@ -4,6 +4,7 @@ from torchrl_voila.objectives.diffusion import DiffusionLoss
 from torchrl_voila.objectives.distillation import DistillationLoss
 from torchrl_voila.objectives.likelihood import ContrastiveLikelihoodLoss
 from torchrl_voila.objectives.observation_classifier import ObservationClassifierLoss
+from torchrl_voila.objectives.transition_classifier import TransitionClassifierLoss
 
 __all__ = [
     "AutoencoderLoss",
@@ -11,4 +12,5 @@ __all__ = [
     "DiffusionLoss",
     "DistillationLoss",
     "ObservationClassifierLoss",
+    "TransitionClassifierLoss",
 ]

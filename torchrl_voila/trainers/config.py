@@ -5,8 +5,9 @@ import dataclasses
 import hashlib
 import json
 
-__all__ = ["STAGES", "IMAGE_STAGE", "STAGE_NETWORKS", "ARCHITECTURE_FIELDS", "STAGE_FIELDS", "OBSERVATION_MODELS",
+__all__ = ["STAGES", "IMAGE_STAGE", "TRANSITION_STAGE", "TRANSITION_MODELS", "STAGE_NETWORKS", "ARCHITECTURE_FIELDS", "STAGE_FIELDS", "OBSERVATION_MODELS",
            "MAX_CATEGORICAL_KEYS", "TrainingConfig", "build_autoencoder", "build_networks", "observation_keys_for",
+           "transition_model_for",
            "stage_config", "stages_for"]
 
 #: The stages of every problem, in order.
@@ -14,6 +15,15 @@ STAGES = ("diffusion", "distill", "likelihood")
 #: The stage run first when the observation is an image (``uint8 [C, H, W]``): the other
 #: stages then learn in its latent (:func:`stages_for`).
 IMAGE_STAGE = "autoencoder"
+#: The stage that trains a categorical transition head (``TrainingConfig.transition_model``):
+#: it replaces ``diffusion`` and ``distill`` (:func:`stages_for`).
+TRANSITION_STAGE = "transition"
+#: ``TrainingConfig.transition_model`` values: ``"categorical"`` learns ``f_T`` as one softmax per
+#: element of the dynamic state leaves (:class:`~torchrl_voila.modules.TransitionClassifier`,
+#: cross-entropy, the ``transition`` stage); ``"diffusion"`` the transition diffusion model and
+#: its distilled generator; ``"auto"`` picks categorical where every dynamic state leaf is
+#: discrete (:meth:`~torchrl_voila.data.SpecCodec.class_layout`).
+TRANSITION_MODELS = ("auto", "categorical", "diffusion")
 #: ``TrainingConfig.observation_model`` values: ``"categorical"`` learns one softmax over a task's
 #: observation ids (sampler and likelihood at once, :class:`~torchrl_voila.modules.ObservationClassifier`,
 #: trained in the likelihood stage: VOPP then branches on the ids exactly); ``"continuous"`` the
@@ -30,6 +40,7 @@ STAGE_NETWORKS = {
     "diffusion": ("transition_denoiser", "observation_denoiser"),
     "distill": ("transition_generator", "observation_generator"),
     "likelihood": ("likelihood",),
+    TRANSITION_STAGE: ("transition_classifier",),
 }
 #: Config fields a resumed run must share with the run that wrote its checkpoints.
 ARCHITECTURE_FIELDS = (
@@ -50,6 +61,7 @@ STAGE_FIELDS = {
     "distill": _OPTIMISATION + _SAMPLER + ("generator_hidden_dim", "num_ode_steps", "distill_noise_draws"),
     "likelihood": _OPTIMISATION + ("likelihood_batch_size", "likelihood_cluster_size", "likelihood_neighbour_pool",
                                    "likelihood_fourier_features", "likelihood_fourier_scale", "likelihood_ensemble"),
+    TRANSITION_STAGE: _OPTIMISATION + ("batch_size", "transition_change_share"),
 }
 
 
@@ -66,6 +78,8 @@ class TrainingConfig:
     #: walls as its ODE teacher (docs/voila.md, "Longer distillation"; benchmarks/floor_wall_leaks.py)
     distill_steps: int = 80_000
     likelihood_steps: int = 9000
+    #: the categorical transition head (``transition_model``; replaces diffusion and distill)
+    transition_steps: int = 3000
     #: the image autoencoder (image problems only; see :func:`stages_for`)
     autoencoder_steps: int = 4000
     autoencoder_batch_size: int = 64
@@ -84,6 +98,12 @@ class TrainingConfig:
     likelihood_neighbour_pool: int = 4096
     #: how observations are learned (:data:`OBSERVATION_MODELS`; the run records what ``"auto"`` chose)
     observation_model: str = "auto"
+    #: how transitions are learned (:data:`TRANSITION_MODELS`; the run records what ``"auto"`` chose)
+    transition_model: str = "auto"
+    #: the categorical head's weight on rare changes: an element that changes in a row weighs
+    #: ``max(1, share / rate)``, ``rate`` how often its leaf changes in the data (0: plain
+    #: cross-entropy; objectives.TransitionClassifierLoss)
+    transition_change_share: float = 0.05
     #: random Fourier features of the likelihood's standardised inputs (0: raw inputs), and the
     #: standard deviation of their frequencies (cycles per standard deviation of the input)
     likelihood_fourier_features: int = 32
@@ -144,7 +164,7 @@ class TrainingConfig:
             raise ValueError(f"autoencoder_channels must be a non-empty list of positive widths, got "
                              f"{self.autoencoder_channels!r}")
         self.autoencoder_channels = channels  # one form (a tuple of ints), so provenance compares alike
-        for field in ("diffusion_steps", "distill_steps", "likelihood_steps", "autoencoder_steps",
+        for field in ("diffusion_steps", "distill_steps", "likelihood_steps", "autoencoder_steps", "transition_steps",
                       "distill_noise_draws", "sampler_fourier_features", "likelihood_fourier_features"):
             if int(getattr(self, field)) < 0:
                 raise ValueError(f"{field} must be >= 0, got {getattr(self, field)}")
@@ -160,6 +180,10 @@ class TrainingConfig:
                 raise ValueError(f"{field} must be positive, got {getattr(self, field)}")
         if self.generator_hidden_dim is not None and int(self.generator_hidden_dim) < 1:
             raise ValueError(f"generator_hidden_dim must be >= 1 or None, got {self.generator_hidden_dim}")
+        if self.transition_model not in TRANSITION_MODELS:
+            raise ValueError(f"transition_model must be one of {TRANSITION_MODELS}, got {self.transition_model!r}")
+        if not 0.0 <= self.transition_change_share <= 1.0:
+            raise ValueError(f"transition_change_share must be in [0, 1], got {self.transition_change_share}")
         if self.observation_model not in OBSERVATION_MODELS:
             raise ValueError(f"observation_model must be one of {OBSERVATION_MODELS}, got {self.observation_model!r}")
         if self.lr_schedule not in ("cosine", "constant"):
@@ -186,8 +210,10 @@ def stage_config(config: TrainingConfig, stage: str) -> tuple[dict, str]:
     return fields, hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()
 
 
-def stages_for(observation_spec) -> tuple[str, ...]:
-    """The stages of a problem with this observation spec: :data:`IMAGE_STAGE` first for images.
+def stages_for(observation_spec, transition_model: str = "diffusion") -> tuple[str, ...]:
+    """The stages of a problem with this observation spec: :data:`IMAGE_STAGE` first for images;
+    with ``transition_model="categorical"`` (:func:`transition_model_for`) :data:`TRANSITION_STAGE`
+    instead of ``diffusion`` and ``distill``.
 
     Examples:
         >>> import torch
@@ -196,10 +222,43 @@ def stages_for(observation_spec) -> tuple[str, ...]:
         ('diffusion', 'distill', 'likelihood')
         >>> stages_for(Bounded(0, 255, shape=(3, 32, 32), dtype=torch.uint8))
         ('autoencoder', 'diffusion', 'distill', 'likelihood')
+        >>> stages_for(Unbounded(shape=(4,)), "categorical")
+        ('transition', 'likelihood')
     """
     from torchrl_voila.modules.autoencoder import image_shape_of
 
-    return ((IMAGE_STAGE,) if image_shape_of(observation_spec) is not None else ()) + STAGES
+    learned = (TRANSITION_STAGE, "likelihood") if transition_model == "categorical" else STAGES
+    return ((IMAGE_STAGE,) if image_shape_of(observation_spec) is not None else ()) + learned
+
+
+def transition_model_for(task_model, config: TrainingConfig) -> str:
+    """``"categorical"`` or ``"diffusion"``: how ``config.transition_model`` learns ``task_model``'s
+    transitions (``"auto"``: categorical where every dynamic state leaf is discrete and the
+    observations are learned by the categorical observation model too: the ``diffusion`` and
+    ``distill`` stages are then not needed at all; a continuous observation model with a
+    categorical transition is not built yet).
+
+    Examples:
+        >>> from torchrl_voila.envs import make_model
+        >>> [transition_model_for(make_model(name), TrainingConfig()) for name in ("rocksample", "floor_positioning")]
+        ['categorical', 'diffusion']
+        >>> transition_model_for(make_model("rocksample"), TrainingConfig(transition_model="diffusion"))
+        'diffusion'
+    """
+    from torchrl_voila.data.codec import state_codecs
+
+    choice = config.transition_model
+    if choice == "diffusion":
+        return choice
+    target = state_codecs(task_model).target
+    categorical_observations = observation_keys_for(task_model, config) is not None
+    if choice == "categorical" and not (target.is_discrete and categorical_observations):
+        raise ValueError(
+            f"transition_model='categorical' needs discrete dynamic state leaves and a categorical observation model; "
+            + (f"{task_model.name}'s {target.continuous_keys} are continuous" if not target.is_discrete else
+               f"{task_model.name}'s observations are learned as continuous")
+            + " (use 'diffusion' or 'auto')")
+    return "categorical" if target.is_discrete and categorical_observations else "diffusion"
 
 
 def observation_keys_for(task_model, config: TrainingConfig) -> int | None:
@@ -241,14 +300,18 @@ def build_autoencoder(image_shape, config: TrainingConfig):
 
 
 def build_networks(state_dim: int, observation_dim: int, num_actions: int, config: TrainingConfig,
-                   transition_dim: int | None = None, num_observation_keys: int | None = None) -> dict:
+                   transition_dim: int | None = None, num_observation_keys: int | None = None,
+                   transition_classes=None) -> dict:
     """``{name: (network, constructor kwargs)}`` of the five VOiLA networks (untrained).
 
     ``state_dim`` is the networks' state input, ``transition_dim`` the part of it the
     transition samples (the dynamic leaves; default: all of it). With ``num_observation_keys``
     (a categorical observation model, :func:`observation_keys_for`) there are three: the
     transition's denoiser and generator, and an
-    :class:`~torchrl_voila.modules.ObservationClassifier` as the ``"likelihood"``.
+    :class:`~torchrl_voila.modules.ObservationClassifier` as the ``"likelihood"``. With
+    ``transition_classes`` (the target codec's :class:`~torchrl_voila.data.codec.ClassLayout`, a
+    categorical transition model) a ``"transition_classifier"`` replaces the transition's denoiser
+    and generator.
     """
     transition_dim = state_dim if transition_dim is None else int(transition_dim)
     from torchrl_voila.modules.networks import Denoiser, Generator, LikelihoodEnsemble, LikelihoodModel
@@ -278,6 +341,15 @@ def build_networks(state_dim: int, observation_dim: int, num_actions: int, confi
     elif config.likelihood_ensemble > 1:
         cls, kwargs = specs["likelihood"]
         specs["likelihood"] = (LikelihoodEnsemble, dict(kwargs, members=config.likelihood_ensemble))
+    if transition_classes is not None:
+        from torchrl_voila.modules.transition_classifier import TransitionClassifier
+
+        del specs["transition_denoiser"], specs["transition_generator"]
+        # raw inputs: with the samplers' smooth Fourier features the head confused a rock's cell with
+        # its neighbours on held-out states (docs/results.md, "A categorical transition head")
+        specs["transition_classifier"] = (TransitionClassifier, dict(
+            state_dim=state_dim, num_classes=list(transition_classes.num_classes),
+            leaf_sizes=list(transition_classes.leaf_sizes), fourier_features=0))
     out = {}
     for name, (cls, kwargs) in specs.items():
         kwargs = dict(width, **kwargs, num_actions=num_actions)  # a network's own width wins

@@ -128,6 +128,7 @@ def transition_tuples(
     target_codec: SpecCodec,
     *,
     residual: bool,
+    classes: bool = False,
     device: torch.device | str | None = None,
 ) -> LearningSet:
     """The VOiLA stages' learning set over raw transitions (TorchRL's ``"next"`` format).
@@ -137,7 +138,10 @@ def transition_tuples(
     ``next_state``, ``observation`` and ``transition_target``: ``next - state`` of the
     ``target_codec`` leaves when ``residual``, else their next value. Rows that also hold
     ``("next", "observation_key")`` (the task's observation ids, for a categorical observation
-    model) pass it on as ``observation_key``. A sampler reading ``"observation"`` finds it as
+    model) pass it on as ``observation_key``. With ``classes`` (a categorical transition head; every
+    ``target_codec`` leaf discrete) they also hold ``transition_classes`` and ``state_classes``,
+    the class indices ``int64 [N, E]`` of the dynamic leaves of ``s'`` and ``s``
+    (:meth:`~torchrl_voila.data.SpecCodec.encode_classes`). A sampler reading ``"observation"`` finds it as
     ``("next", "observation")``, encoded by ``observation_codec``.
 
     Examples:
@@ -157,6 +161,8 @@ def transition_tuples(
         True
     """
     keys = ("state", "action", ("next", "state"), ("next", "observation"))
+    if classes:
+        target_codec.class_layout()  # a clear error now, not in the first minibatch
     with_ids = ("next", "observation_key") in rows.keys(include_nested=True)
     absent = [key for key in keys if key not in rows.keys(include_nested=True)]
     if absent:
@@ -168,6 +174,9 @@ def transition_tuples(
         tuples["transition_target"] = target - now if residual else target
         if with_ids:
             tuples["observation_key"] = batch.get(("next", "observation_key")).reshape(batch.batch_size).long()
+        if classes:
+            tuples["transition_classes"] = target_codec.encode_classes(batch.get(("next", "state")))
+            tuples["state_classes"] = target_codec.encode_classes(batch.get("state"))
         return tuples
 
     keys = keys + ((("next", "observation_key"),) if with_ids else ())

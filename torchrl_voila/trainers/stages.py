@@ -34,7 +34,7 @@ from torchrl_voila.trainers.checkpoint import (
     restore_rng_state,
     save_checkpoint,
 )
-from torchrl_voila.trainers.config import IMAGE_STAGE, STAGE_NETWORKS, STAGES, TrainingConfig
+from torchrl_voila.trainers.config import IMAGE_STAGE, STAGE_NETWORKS, STAGES, TRANSITION_STAGE, TrainingConfig
 from torchrl_voila.trainers.learning_set import CHUNK_ROWS, LearningSet
 
 __all__ = ["TrainingDivergedError", "train_stage", "fit_stage_normalization", "restore_networks", "likelihood_spread"]
@@ -57,7 +57,7 @@ def _generator(seed: int, device) -> torch.Generator:
 def _stage_seed(config: TrainingConfig, stage: str, purpose: int) -> int:
     # Distinct, reproducible streams per stage and purpose (sampling, loss noise, teacher noise);
     # the image stage comes after the others here, so their streams are those of runs without it.
-    index = STAGES.index(stage) if stage in STAGES else len(STAGES)
+    index = STAGES.index(stage) if stage in STAGES else len(STAGES) + (stage == TRANSITION_STAGE)
     return config.seed * 1_000 + index * 10 + purpose
 
 
@@ -72,6 +72,11 @@ def _stage_losses(stage: str, nets: dict, teachers: dict, config: TrainingConfig
     )
 
     continuous = "observation_denoiser" in nets  # else a categorical observation model (no denoiser)
+    if stage == TRANSITION_STAGE:  # the categorical transition head (objectives.TransitionClassifierLoss)
+        from torchrl_voila.objectives import TransitionClassifierLoss
+
+        return {"transition": TransitionClassifierLoss(nets["transition_classifier"],
+                                                       change_share=config.transition_change_share)}
     if stage == IMAGE_STAGE:
         return {"autoencoder": AutoencoderLoss(nets["autoencoder"])}  # reads "image"
     if stage == "diffusion":
@@ -362,6 +367,12 @@ def fit_stage_normalization(nets: dict, data: TensorDict | LearningSet, stage: s
     """Fit ``stage``'s networks' standardisation to the data (one streaming pass over chunks), through
     the networks' ``fit_normalization`` (that of :class:`~torchrl_voila.modules.trunk._Wrappable`)."""
     if stage == IMAGE_STAGE:  # images are scaled to [0, 1]; nothing to fit
+        return
+    if stage == TRANSITION_STAGE:  # the state's statistics, and how often each leaf changes
+        data = _learning_set(data)
+        head = nets["transition_classifier"].fit_normalization(data.moments(["state"])["state"])
+        chunks = [(chunk["state_classes"], chunk["transition_classes"]) for chunk in data.chunks()]
+        head.fit_change_rates(*(torch.cat(part) for part in zip(*chunks)))
         return
     if stage == "distill":  # the student works in its teacher's standardised space
         nets["transition_generator"].copy_normalization(nets["transition_denoiser"])

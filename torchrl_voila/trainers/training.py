@@ -69,12 +69,14 @@ from torchrl_voila.trainers.config import (
     IMAGE_STAGE,
     STAGE_NETWORKS,
     STAGES,
+    TRANSITION_STAGE,
     TrainingConfig,
     build_autoencoder,
     build_networks,
     observation_keys_for,
     stage_config,
     stages_for,
+    transition_model_for,
 )
 from torchrl_voila.trainers.curves import plot_training_curves
 from torchrl_voila.trainers.learning_set import CHUNK_ROWS, transition_tuples
@@ -260,8 +262,8 @@ def train_voila(
         a stage is missing).
     """
     config = (config or TrainingConfig()).validate()
-    if stage != "all" and stage not in (IMAGE_STAGE,) + STAGES:
-        raise ValueError(f"stage must be 'all' or one of {(IMAGE_STAGE,) + STAGES}, got {stage!r}")
+    if stage != "all" and stage not in (IMAGE_STAGE,) + STAGES + (TRANSITION_STAGE,):
+        raise ValueError(f"stage must be 'all' or one of {(IMAGE_STAGE,) + STAGES + (TRANSITION_STAGE,)}, got {stage!r}")
     data_dir, run = Path(data_dir), _RunState(Path(run_dir))
     manifest = read_manifest(data_dir)
     run.dir.mkdir(parents=True, exist_ok=True)
@@ -279,6 +281,7 @@ def _train_locked(data_dir, run, manifest, stage, config, resume, progress, verb
     # The run records the observation model "auto" chose for this task, not "auto".
     categorical = observation_keys_for(task_model, config) is not None
     config = dataclasses.replace(config, observation_model="categorical" if categorical else "continuous")
+    config = dataclasses.replace(config, transition_model=transition_model_for(task_model, config))  # likewise
     record = {
         "data_dir": str(data_dir.resolve()),
         "problem": manifest["problem"],
@@ -307,10 +310,13 @@ def _run_stages(data_dir, run, manifest, task_model, stage, config, resume, prog
     """The body of :func:`train_voila`: data, networks, the stages in order, the final model."""
     device = torch.device(config.device)
     codecs = state_codecs(task_model)  # f_T learns the dynamic leaves; static and derived ones are the task's
-    stages = stages_for(task_model.observation_spec)
+    stages = stages_for(task_model.observation_spec, config.transition_model)
     if stage != "all" and stage not in stages:
-        raise ValueError(f"stage {stage!r} is for image observations; {manifest['problem']} observes "
-                         f"{task_model.observation_spec.dtype} {tuple(task_model.observation_spec.shape)}")
+        if stage == IMAGE_STAGE:
+            raise ValueError(f"stage {stage!r} is for image observations; {manifest['problem']} observes "
+                             f"{task_model.observation_spec.dtype} {tuple(task_model.observation_spec.shape)}")
+        raise ValueError(f"stage {stage!r} is not a stage of this run: its transition model is "
+                         f"{config.transition_model!r}, whose stages are {stages} (--transition-model)")
     torch.manual_seed(config.seed)
     buffer = load_transitions(data_dir)  # verified against its checksums, mapped read-only
     data_info = {"checksum": buffer.checksum, "num_transitions": len(buffer), "problem": manifest["problem"]}
@@ -412,10 +418,12 @@ def _run_stages(data_dir, run, manifest, task_model, stage, config, resume, prog
         # A categorical observation model learns the task's ids of the observations (sampler and
         # likelihood in one) and keeps which observation each id stands for (its vocabulary).
         rows.set(("next", "observation_key"), _observation_ids(task_model, observations))
+    categorical_transition = config.transition_model == "categorical"
     data = transition_tuples(rows, state_codec, observation_codec, codecs.target,
-                             residual=config.transition_residual, device=device)
+                             residual=config.transition_residual, classes=categorical_transition, device=device)
     built = build_networks(state_codec.dim, observation_codec.dim, task_model.num_actions, config,
-                           transition_dim=codecs.target.dim, num_observation_keys=num_keys)
+                           transition_dim=codecs.target.dim, num_observation_keys=num_keys,
+                           transition_classes=codecs.target.class_layout() if categorical_transition else None)
     nets.update({name: net for name, (net, _) in built.items()})
     network_kwargs.update({name: kwargs for name, (_, kwargs) in built.items()})
     if num_keys is not None:
@@ -423,7 +431,7 @@ def _run_stages(data_dir, run, manifest, task_model, stage, config, resume, prog
             chunk = data[start : start + CHUNK_ROWS]
             nets["likelihood"].set_vocabulary(chunk["observation_key"], chunk["observation"])
     del raw, observations
-    for name in STAGES:
+    for name in (name for name in stages if name != IMAGE_STAGE):
         run_stage(name, data, nets)
     return _finish(run, summary, summary_path, record, stages, nets, encoder, network_kwargs, task_model, manifest,
                    config, device, verbose)
@@ -448,7 +456,12 @@ def _finish(run, summary, summary_path, record, stages, nets, encoder, network_k
     if all(ckpt is not None and ckpt["step"] >= ckpt["total_steps"] for ckpt in finals.values()):
         for name in stages:
             restore_networks(nets, finals[name], name)
-        names = tuple(name for name in ("transition_generator", "observation_generator", "likelihood") if name in nets)
+        # f_T: the distilled generator, or the categorical head saved in its place (its class tells them apart)
+        f_t = nets.get("transition_classifier", nets.get("transition_generator"))
+        if "transition_classifier" in nets:
+            network_kwargs = {**network_kwargs, "transition_generator": network_kwargs["transition_classifier"]}
+        names = ("transition_generator",) + tuple(name for name in ("observation_generator", "likelihood")
+                                                  if name in nets)
         names += ("observation_encoder",) if encoder is not None else ()
         if "observation_generator" in nets:
             model_class, observation_nets = LearnedPOMDPModel, (nets["observation_generator"], nets["likelihood"])
@@ -457,7 +470,7 @@ def _finish(run, summary, summary_path, record, stages, nets, encoder, network_k
             model_class, observation_nets, extra = LearnedDiscreteObservationModel, (nets["likelihood"],), {}
         model = model_class(
             task_model,
-            nets["transition_generator"],
+            f_t,
             *observation_nets,
             **extra,
             network_kwargs={k: network_kwargs[k] for k in names},
@@ -467,6 +480,7 @@ def _finish(run, summary, summary_path, record, stages, nets, encoder, network_k
             transition_temperature=0.0 if task_model.deterministic_dynamics else 1.0,
             device=device,
         )
+        summary["transition_model"] = config.transition_model
         summary["deterministic_dynamics"] = model.deterministic_dynamics
         summary["transition_temperature"] = model.transition_temperature
         if encoder is not None:
