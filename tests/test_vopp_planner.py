@@ -527,16 +527,18 @@ def test_num_levels_counts_every_search_level():
     assert int(info["num_simulated_steps"]) <= levels * 200
 
 
-def test_host_syncs_per_level_stay_bounded():
+@pytest.mark.parametrize("problem,kwargs,bound", [("navigation", {}, 20.5), ("mars", {"n": 20, "m": 20}, 16.0)])
+def test_host_syncs_per_level_stay_bounded(problem, kwargs, bound):
     # A regression bound on the calls that would stall a GPU (nonzero, unique, bool(t), int(t),
-    # .item(), ...): about 20 per level on Navigation when this test was written.
+    # .item(), ...): 19.7 per level on Navigation and 15.5 on MARS(20, 20) when last measured
+    # (19.7 and 16.5 before the lean-level changes of issue 14 item 5).
     from torchrl_voila.envs import make_model
     from torchrl_voila.planners.vopp.host_syncs import HostSyncCounter
 
-    model = make_model("navigation", seed=0)
+    model = make_model(problem, seed=0, **kwargs)
     belief = model.initial_belief(1000, generator=torch.Generator().manual_seed(0)).unsqueeze(0)
     with HostSyncCounter() as syncs:
         _, info = plan(model, belief, num_iterations=6, num_simulations=300)
     levels = int(info["num_levels"])
     assert levels >= 6
-    assert syncs.count / levels <= 22, dict(syncs.by_kind)
+    assert syncs.count / levels <= bound, dict(syncs.by_kind)
