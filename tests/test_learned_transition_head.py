@@ -23,6 +23,12 @@ def test_the_class_layout_round_trips_every_discrete_problems_dynamic_leaves(nam
     layout = codec.class_layout()
     assert classes.shape == (64, len(layout.num_classes))
     assert bool((classes >= 0).all()) and bool((classes < torch.tensor(layout.num_classes)).all())
+    # one-hot classes: exactly one feature per element, at its class
+    one_hot = codec.encode_class_onehot(state)
+    assert one_hot.shape == (64, sum(layout.num_classes))
+    assert torch.equal(one_hot.gather(-1, classes + torch.tensor([0, *layout.num_classes[:-1]]).cumsum(0)),
+                       torch.ones(classes.shape))
+    assert torch.equal(one_hot.sum(-1), torch.full((64,), float(len(layout.num_classes))))
     back = codec.decode_classes(classes)
     for key in codec.keys:
         assert back.get(key).dtype == state.get(key).dtype
@@ -129,19 +135,21 @@ def test_gumbel_draws_at_temperature_one_follow_the_softmax_and_zero_is_its_argm
 
 
 # ---------------------------------------------------------------------------- the model
-def _mars_model(**kwargs):
+def _mars_model(input_encoding="vector", **kwargs):
     task = make_model("mars", n=5, m=3)
     codecs = state_codecs(task)
     layout = codecs.target.class_layout()
-    head = TransitionClassifier(codecs.input.dim, task.num_actions, layout.num_classes, layout.leaf_sizes,
-                                hidden_dim=16, num_layers=1)
+    width = sum(codecs.input.class_layout().num_classes) if input_encoding == "classes" else codecs.input.dim
+    head = TransitionClassifier(width, task.num_actions, layout.num_classes, layout.leaf_sizes,
+                                hidden_dim=16, num_layers=1, input_encoding=input_encoding)
     classifier = ObservationClassifier(codecs.input.dim, task.num_actions, task.num_observation_keys,
                                        SpecCodec(task.observation_spec).dim, hidden_dim=16, num_layers=1)
     return LearnedDiscreteObservationModel(task, head, classifier, **kwargs)
 
 
-def test_static_leaves_are_bitwise_unchanged_by_the_categorical_head():
-    model = _mars_model(transition_temperature=1.0)
+@pytest.mark.parametrize("input_encoding", ["vector", "classes"])
+def test_static_leaves_are_bitwise_unchanged_by_the_categorical_head(input_encoding):
+    model = _mars_model(input_encoding, transition_temperature=1.0)
     assert model.categorical_transition
     td = model.initial_belief(256, generator=torch.Generator().manual_seed(0))
     td["action"] = torch.randint(model.num_actions, (256,), generator=torch.Generator().manual_seed(1))

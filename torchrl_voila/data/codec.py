@@ -221,6 +221,25 @@ class SpecCodec:
             parts.append(flat.long())
         return torch.cat(parts, dim=-1) if len(parts) > 1 else parts[0]
 
+    def encode_class_onehot(self, value: TensorDictBase) -> torch.Tensor:
+        """``float32[*batch, sum(num_classes)]``: every element's class (:meth:`encode_classes`) one-hot.
+
+        Unlike :meth:`encode`, a bounded integer (MARS's coordinates) or a bit is one feature
+        per value, so "this agent is in column 3" is one feature, not a number to compare.
+
+        Examples:
+            >>> import torch
+            >>> from torchrl.data import Bounded, Composite
+            >>> codec = SpecCodec(Composite(x=Bounded(-1, 1, shape=(2,), dtype=torch.int16)))
+            >>> codec.encode_class_onehot(TensorDict({"x": torch.tensor([[-1, 1]], dtype=torch.int16)}, [1]))
+            tensor([[1., 0., 0., 0., 0., 1.]])
+        """
+        classes = self.encode_classes(value)
+        counts = torch.tensor(self.class_layout().num_classes, device=classes.device)
+        starts = torch.cumsum(counts, 0) - counts
+        out = torch.zeros(*classes.shape[:-1], int(counts.sum()), device=classes.device)
+        return out.scatter_(-1, classes + starts, 1.0)
+
     def decode_classes(self, classes: torch.Tensor) -> TensorDict | torch.Tensor:
         """Inverse of :meth:`encode_classes`: a TensorDict (a tensor for a non-composite spec)."""
         layout = self.class_layout()

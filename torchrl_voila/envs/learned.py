@@ -230,6 +230,8 @@ class LearnedPOMDPModel(LearnedInference, LearnedPersistence, POMDPModel):
             "observation_generator": ("sample_dim", self.observation_codec.dim, "cond_dim", self.state_codec.dim),
             "likelihood": ("obs_dim", self.observation_codec.dim, "state_dim", self.state_codec.dim),
         }
+        if self.categorical_transition:  # checked below, against the class layouts
+            del expected["transition_generator"]
         for name, (out_attr, out_dim, in_attr, in_dim) in expected.items():
             net = getattr(self, name)
             for attr, dim in ((out_attr, out_dim), (in_attr, in_dim)):
@@ -242,10 +244,15 @@ class LearnedPOMDPModel(LearnedInference, LearnedPersistence, POMDPModel):
         if self.categorical_transition:
             layout = self.target_codec.class_layout() if self.target_codec.is_discrete else None
             head = self.transition_generator
-            if layout is None or tuple(head.num_classes) != layout.num_classes or head.state_dim != self.state_codec.dim:
+            one_hot = head.input_encoding == "classes"
+            if one_hot and not self.state_codec.is_discrete:
+                raise ValueError(f"LearnedPOMDPModel: the TransitionClassifier reads one-hot classes, but "
+                                 f"{self.task_model.name}'s state leaves {self.state_codec.continuous_keys} are continuous")
+            width = sum(self.state_codec.class_layout().num_classes) if one_hot else self.state_codec.dim
+            if layout is None or tuple(head.num_classes) != layout.num_classes or head.state_dim != width:
                 raise ValueError(
                     f"LearnedPOMDPModel: the TransitionClassifier reads states of {head.state_dim} features and "
-                    f"predicts classes {list(head.num_classes)}, but {self.task_model.name} has {self.state_codec.dim} "
+                    f"predicts classes {list(head.num_classes)}, but {self.task_model.name} has {width} "
                     + (f"and the classes {list(layout.num_classes)} ({', '.join(map(str, layout.keys))})" if layout
                        else f"and continuous dynamic leaves {self.target_codec.continuous_keys}")
                 )
@@ -324,6 +331,8 @@ class LearnedPOMDPModel(LearnedInference, LearnedPersistence, POMDPModel):
         n = action.shape[0]
         state_vector = self.state_codec.encode(state)
         if self.categorical_transition:  # the classes of every dynamic leaf element, Gumbel noise scaled by tau
+            if self.transition_generator.input_encoding == "classes":
+                state_vector = self.state_codec.encode_class_onehot(state)
             classes = self.transition_generator.sample(state_vector, action, temperature=self.transition_temperature,
                                                        generator=generator)
             return self._complete_state(state, self.target_codec.decode_classes(classes))

@@ -47,6 +47,10 @@ class TransitionClassifier(_Wrappable):
         hidden_dim, num_layers: the trunk (:class:`~torchrl_voila.modules.ConditionalMLP`).
         fourier_features, fourier_scale: random Fourier features of the standardised state
             (0: raw inputs).
+        input_encoding: what the ``state`` input is, a declaration for the model that feeds it:
+            ``"vector"`` (default) the model's state codec encoding (``SpecCodec.encode``), or
+            ``"classes"`` every element's class one-hot (``SpecCodec.encode_class_onehot``; a
+            discrete state only), which makes "this agent is in column 3" one feature.
 
     Examples:
         >>> net = TransitionClassifier(state_dim=4, num_actions=2, num_classes=[3, 2, 2], hidden_dim=16)
@@ -78,8 +82,12 @@ class TransitionClassifier(_Wrappable):
         num_layers: int = 3,
         fourier_features: int = 0,
         fourier_scale: float = 5.0,
+        input_encoding: str = "vector",
     ) -> None:
         super().__init__()
+        if input_encoding not in ("vector", "classes"):
+            raise ValueError(f"TransitionClassifier: input_encoding must be 'vector' or 'classes', got {input_encoding!r}")
+        self.input_encoding = input_encoding
         num_classes = [int(c) for c in num_classes]
         if int(state_dim) != state_dim or state_dim < 1:
             raise ValueError(f"TransitionClassifier: state_dim must be an integer >= 1, got {state_dim}")

@@ -61,7 +61,7 @@ STAGE_FIELDS = {
     "distill": _OPTIMISATION + _SAMPLER + ("generator_hidden_dim", "num_ode_steps", "distill_noise_draws"),
     "likelihood": _OPTIMISATION + ("likelihood_batch_size", "likelihood_cluster_size", "likelihood_neighbour_pool",
                                    "likelihood_fourier_features", "likelihood_fourier_scale", "likelihood_ensemble"),
-    TRANSITION_STAGE: _OPTIMISATION + ("batch_size", "transition_change_share"),
+    TRANSITION_STAGE: _OPTIMISATION + ("batch_size", "transition_change_share", "transition_input"),
 }
 
 
@@ -104,6 +104,10 @@ class TrainingConfig:
     #: ``max(1, share / rate)``, ``rate`` how often its leaf changes in the data (0: plain
     #: cross-entropy; objectives.TransitionClassifierLoss)
     transition_change_share: float = 0.05
+    #: what the categorical head reads: ``"classes"`` every state element's class one-hot where
+    #: every input leaf is discrete (else the vector), ``"vector"`` the state codec's encoding
+    #: (modules.TransitionClassifier's ``input_encoding``)
+    transition_input: str = "classes"
     #: random Fourier features of the likelihood's standardised inputs (0: raw inputs), and the
     #: standard deviation of their frequencies (cycles per standard deviation of the input)
     likelihood_fourier_features: int = 32
@@ -182,6 +186,8 @@ class TrainingConfig:
             raise ValueError(f"generator_hidden_dim must be >= 1 or None, got {self.generator_hidden_dim}")
         if self.transition_model not in TRANSITION_MODELS:
             raise ValueError(f"transition_model must be one of {TRANSITION_MODELS}, got {self.transition_model!r}")
+        if self.transition_input not in ("classes", "vector"):
+            raise ValueError(f"transition_input must be 'classes' or 'vector', got {self.transition_input!r}")
         if not 0.0 <= self.transition_change_share <= 1.0:
             raise ValueError(f"transition_change_share must be in [0, 1], got {self.transition_change_share}")
         if self.observation_model not in OBSERVATION_MODELS:
@@ -301,7 +307,7 @@ def build_autoencoder(image_shape, config: TrainingConfig):
 
 def build_networks(state_dim: int, observation_dim: int, num_actions: int, config: TrainingConfig,
                    transition_dim: int | None = None, num_observation_keys: int | None = None,
-                   transition_classes=None) -> dict:
+                   transition_classes=None, transition_input_classes=None) -> dict:
     """``{name: (network, constructor kwargs)}`` of the five VOiLA networks (untrained).
 
     ``state_dim`` is the networks' state input, ``transition_dim`` the part of it the
@@ -311,7 +317,8 @@ def build_networks(state_dim: int, observation_dim: int, num_actions: int, confi
     :class:`~torchrl_voila.modules.ObservationClassifier` as the ``"likelihood"``. With
     ``transition_classes`` (the target codec's :class:`~torchrl_voila.data.codec.ClassLayout`, a
     categorical transition model) a ``"transition_classifier"`` replaces the transition's denoiser
-    and generator.
+    and generator; with ``transition_input_classes`` (the input codec's layout) it reads the
+    state's classes one-hot instead of the ``state_dim`` vector.
     """
     transition_dim = state_dim if transition_dim is None else int(transition_dim)
     from torchrl_voila.modules.networks import Denoiser, Generator, LikelihoodEnsemble, LikelihoodModel
@@ -347,9 +354,11 @@ def build_networks(state_dim: int, observation_dim: int, num_actions: int, confi
         del specs["transition_denoiser"], specs["transition_generator"]
         # raw inputs: with the samplers' smooth Fourier features the head confused a rock's cell with
         # its neighbours on held-out states (docs/results.md, "A categorical transition head")
+        one_hot = transition_input_classes is not None
         specs["transition_classifier"] = (TransitionClassifier, dict(
-            state_dim=state_dim, num_classes=list(transition_classes.num_classes),
-            leaf_sizes=list(transition_classes.leaf_sizes), fourier_features=0))
+            state_dim=sum(transition_input_classes.num_classes) if one_hot else state_dim,
+            num_classes=list(transition_classes.num_classes), leaf_sizes=list(transition_classes.leaf_sizes),
+            fourier_features=0, input_encoding="classes" if one_hot else "vector"))
     out = {}
     for name, (cls, kwargs) in specs.items():
         kwargs = dict(width, **kwargs, num_actions=num_actions)  # a network's own width wins

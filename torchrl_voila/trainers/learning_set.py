@@ -141,7 +141,8 @@ def transition_tuples(
     model) pass it on as ``observation_key``. With ``classes`` (a categorical transition head; every
     ``target_codec`` leaf discrete) they also hold ``transition_classes`` and ``state_classes``,
     the class indices ``int64 [N, E]`` of the dynamic leaves of ``s'`` and ``s``
-    (:meth:`~torchrl_voila.data.SpecCodec.encode_classes`). A sampler reading ``"observation"`` finds it as
+    (:meth:`~torchrl_voila.data.SpecCodec.encode_classes`), and for a discrete ``state_codec``
+    ``state_class_onehot``, every class of ``s`` one-hot (:meth:`~torchrl_voila.data.SpecCodec.encode_class_onehot`). A sampler reading ``"observation"`` finds it as
     ``("next", "observation")``, encoded by ``observation_codec``.
 
     Examples:
@@ -177,6 +178,8 @@ def transition_tuples(
         if classes:
             tuples["transition_classes"] = target_codec.encode_classes(batch.get(("next", "state")))
             tuples["state_classes"] = target_codec.encode_classes(batch.get("state"))
+            if state_codec.is_discrete:
+                tuples["state_class_onehot"] = state_codec.encode_class_onehot(batch.get("state"))
         return tuples
 
     keys = keys + ((("next", "observation_key"),) if with_ids else ())

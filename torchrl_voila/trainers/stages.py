@@ -75,8 +75,10 @@ def _stage_losses(stage: str, nets: dict, teachers: dict, config: TrainingConfig
     if stage == TRANSITION_STAGE:  # the categorical transition head (objectives.TransitionClassifierLoss)
         from torchrl_voila.objectives import TransitionClassifierLoss
 
-        return {"transition": TransitionClassifierLoss(nets["transition_classifier"],
-                                                       change_share=config.transition_change_share)}
+        head = nets["transition_classifier"]
+        loss = TransitionClassifierLoss(head, change_share=config.transition_change_share)
+        loss.set_keys(state=_head_input(head))
+        return {"transition": loss}
     if stage == IMAGE_STAGE:
         return {"autoencoder": AutoencoderLoss(nets["autoencoder"])}  # reads "image"
     if stage == "diffusion":
@@ -112,6 +114,11 @@ def _stage_losses(stage: str, nets: dict, teachers: dict, config: TrainingConfig
         out[name] = ContrastiveLikelihoodLoss(model)
         out[name].set_keys(next_state="next_state", action="action", observation="observation")
     return out
+
+
+def _head_input(head) -> str:
+    """The learning-set column a categorical transition head reads (its ``input_encoding``)."""
+    return "state_class_onehot" if head.input_encoding == "classes" else "state"
 
 
 def _distillation_set(data: LearningSet, losses: dict, config: TrainingConfig, progress: bool) -> LearningSet:
@@ -370,7 +377,8 @@ def fit_stage_normalization(nets: dict, data: TensorDict | LearningSet, stage: s
         return
     if stage == TRANSITION_STAGE:  # the state's statistics, and how often each leaf changes
         data = _learning_set(data)
-        head = nets["transition_classifier"].fit_normalization(data.moments(["state"])["state"])
+        head = nets["transition_classifier"]
+        head.fit_normalization(data.moments([_head_input(head)])[_head_input(head)])
         chunks = [(chunk["state_classes"], chunk["transition_classes"]) for chunk in data.chunks()]
         head.fit_change_rates(*(torch.cat(part) for part in zip(*chunks)))
         return

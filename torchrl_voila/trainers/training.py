@@ -423,7 +423,10 @@ def _run_stages(data_dir, run, manifest, task_model, stage, config, resume, prog
                              residual=config.transition_residual, classes=categorical_transition, device=device)
     built = build_networks(state_codec.dim, observation_codec.dim, task_model.num_actions, config,
                            transition_dim=codecs.target.dim, num_observation_keys=num_keys,
-                           transition_classes=codecs.target.class_layout() if categorical_transition else None)
+                           transition_classes=codecs.target.class_layout() if categorical_transition else None,
+                           transition_input_classes=codecs.input.class_layout() if (
+                               categorical_transition and config.transition_input == "classes"
+                               and codecs.input.is_discrete) else None)
     nets.update({name: net for name, (net, _) in built.items()})
     network_kwargs.update({name: kwargs for name, (_, kwargs) in built.items()})
     if num_keys is not None:
