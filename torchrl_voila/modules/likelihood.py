@@ -15,20 +15,37 @@ from torchrl_voila.modules.features import fourier_encode, fourier_frequencies
 from torchrl_voila.modules.normalizer import FeatureNormalizer
 from torchrl_voila.modules.trunk import ConditionalMLP, _check_features, _Wrappable
 
-__all__ = ["LikelihoodEnsemble", "LikelihoodModel"]
+__all__ = ["LIKELIHOOD_FORMS", "LikelihoodEnsemble", "LikelihoodModel"]
+
+
+#: the forms of :class:`LikelihoodModel`
+LIKELIHOOD_FORMS = ("joint", "gaussian")
 
 
 class LikelihoodModel(_Wrappable):
     """Unnormalised observation log-likelihood ``l(s', a, o)`` (``exp(l)``: relative particle weights).
+
+    ``form="joint"`` (default) scores the pair with one MLP of ``(s', a, o)``. ``form="gaussian"``
+    restricts it to a diagonal Gaussian over the standardised observation: an MLP of ``(s', a)``
+    predicts the mean ``mu`` and log-scale ``rho`` of each feature and
+    ``l = -1/2 sum(((o - mu) / exp(rho))^2) - sum(rho)`` (the log-density up to a constant). The
+    network then learns what ``s'`` should look like, as a regression, instead of a comparison
+    of every state with every observation; ``o`` enters only through that distance, so its
+    Fourier features are not used.
 
     Examples:
         >>> lik = LikelihoodModel(state_dim=3, num_actions=2, obs_dim=4, hidden_dim=16)
         >>> s, a, o = torch.randn(5, 3), torch.randint(2, (5,)), torch.randn(6, 4)
         >>> lik(s, a, o[:5]).shape, lik.pairwise_logits(s, a, o).shape
         (torch.Size([5]), torch.Size([5, 6]))
+        >>> gauss = LikelihoodModel(state_dim=3, num_actions=2, obs_dim=4, hidden_dim=16, form="gaussian")
+        >>> torch.allclose(gauss.pairwise_logits(s, a, o)[torch.arange(5), torch.arange(5)], gauss(s, a, o[:5]))
+        True
     """
 
     default_in_keys = ("next_state", "action", "observation")
+    #: bounds of the gaussian form's log-scale (standardised units), so no feature gets infinite weight
+    log_scale_bounds = (-5.0, 3.0)
     default_out_keys = ("log_likelihood",)
     normalized_inputs = ("state_normalizer", "observation_normalizer")
 
@@ -42,18 +59,23 @@ class LikelihoodModel(_Wrappable):
         fourier_features: int = 0,
         fourier_scale: float = 5.0,
         fourier_seed: int = 0,
+        form: str = "joint",
     ) -> None:
         super().__init__()
         if obs_dim < 1:
             raise ValueError(f"LikelihoodModel: obs_dim must be >= 1, got {obs_dim}")
+        if form not in LIKELIHOOD_FORMS:
+            raise ValueError(f"LikelihoodModel: form must be one of {LIKELIHOOD_FORMS}, got {form!r}")
+        self.form = form
         if fourier_features < 0:
             raise ValueError(f"LikelihoodModel: fourier_features must be >= 0, got {fourier_features}")
         self.state_dim, self.num_actions, self.obs_dim = int(state_dim), int(num_actions), int(obs_dim)
         self.fourier_features = int(fourier_features)
         extra = 2 * self.fourier_features
+        gaussian = form == "gaussian"
         self.net = ConditionalMLP(
-            obs_dim + extra, 1, num_actions=num_actions, cond_dim=state_dim + extra if state_dim else 0,
-            hidden_dim=hidden_dim, num_layers=num_layers,
+            0 if gaussian else obs_dim + extra, 2 * obs_dim if gaussian else 1, num_actions=num_actions,
+            cond_dim=state_dim + extra if state_dim else 0, hidden_dim=hidden_dim, num_layers=num_layers,
         )
         # Random Fourier features of the standardised inputs (fixed, part of the state_dict):
         # a sharp sensor makes l vary over a few hundredths of a standard deviation, which a
@@ -67,6 +89,19 @@ class LikelihoodModel(_Wrappable):
         self.net.check_input_values = False
         self.state_normalizer = FeatureNormalizer(state_dim)
         self.observation_normalizer = FeatureNormalizer(obs_dim)
+
+    def restrict_state_fourier(self, features: torch.Tensor) -> "LikelihoodModel":
+        """Keep the state's Fourier features to the state features where ``features`` (bool
+        ``[state_dim]``) is true: the other features' frequencies become 0 (saved with the
+        weights). Why: the frequencies mix every state feature, and where the observation does not
+        depend on some (a robot's velocities seen by a camera), their phases are noise to it."""
+        if not self.fourier_features or not self.state_dim:
+            return self
+        features = torch.as_tensor(features, dtype=torch.bool).reshape(-1)
+        if features.numel() != self.state_dim:
+            raise ValueError(f"{self.name}.restrict_state_fourier: needs {self.state_dim} flags, got {features.numel()}")
+        self.state_frequencies[~features.to(self.state_frequencies.device)] = 0.0
+        return self
 
     def _check(self, next_state, action, observation, obs_batch=None) -> torch.Size:
         batch = self._check_action(action)
@@ -90,8 +125,18 @@ class LikelihoodModel(_Wrappable):
         obs = self._features(self.observation_normalizer.normalize(observation), "observation_frequencies")
         return self.net.project_input(obs)
 
+    def _gaussian_logits(self, state_part: torch.Tensor, observation: torch.Tensor) -> torch.Tensor:
+        """The gaussian form's ``l`` from the first layer's ``(s', a)`` part ``[..., H]`` and the
+        observation ``[..., obs_dim]`` (broadcast against each other)."""
+        mean, log_scale = self.net.run_body(state_part).chunk(2, dim=-1)
+        log_scale = log_scale.clamp(*self.log_scale_bounds)
+        z = (self.observation_normalizer.normalize(observation) - mean) * torch.exp(-log_scale)
+        return -0.5 * z.square().sum(-1) - log_scale.sum(-1)
+
     def forward(self, next_state, action, observation) -> torch.Tensor:
         self._check(next_state, action, observation)
+        if self.form == "gaussian":
+            return self._gaussian_logits(self.state_projection(next_state) + self.net.action_embedding(action), observation)
         h = self.state_projection(next_state) + self.net.action_embedding(action) + self.observation_projection(observation)
         return self.net.run_body(h).squeeze(-1)
 
@@ -109,6 +154,8 @@ class LikelihoodModel(_Wrappable):
             )
         self._check(next_state, action, observation, obs_batch=observation.shape[:1])
         state_part = self.state_projection(next_state) + self.net.action_embedding(action)  # [N, H]
+        if self.form == "gaussian":
+            return self._gaussian_logits(state_part.unsqueeze(1), observation.unsqueeze(0))
         obs_part = self.observation_projection(observation)  # [M, H]
         return self.net.run_body(state_part.unsqueeze(1) + obs_part.unsqueeze(0)).squeeze(-1)
 
@@ -131,6 +178,9 @@ class LikelihoodModel(_Wrappable):
             True
         """
         state_part = self.state_projection(next_state)
+        if self.form == "gaussian":
+            h = state_part + self.net.action_embedding(action).unsqueeze(-2)
+            return self._gaussian_logits(h, observation.unsqueeze(-2))
         shared = self.shared_projection(action, observation).unsqueeze(-2)
         if isinstance(state_part, torch.Tensor) and not torch.is_grad_enabled():
             h = state_part.add_(shared)  # a fresh tensor: no second [B, P, H] buffer
@@ -182,6 +232,12 @@ class LikelihoodEnsemble(_Wrappable):
     def state_normalizer(self) -> FeatureNormalizer:
         """The members' (shared) state statistics."""
         return self.members[0].state_normalizer
+
+    def restrict_state_fourier(self, features: torch.Tensor) -> "LikelihoodEnsemble":
+        """:meth:`LikelihoodModel.restrict_state_fourier` for every member."""
+        for member in self.members:
+            member.restrict_state_fourier(features)
+        return self
 
     def fit_normalization(self, *data) -> "LikelihoodEnsemble":
         """Fit every member's statistics (:meth:`LikelihoodModel.fit_normalization`)."""

@@ -14,10 +14,17 @@ The particle filter compares ``exp(l)`` across particles for one real observatio
 filter needs. ``direction="both"`` (default) adds both, whose joint optimum is the pointwise
 mutual information ``log p(o | s', a) - log p(o)`` (+ a constant), good for filtering and for
 comparing observations at a planning node.
+
+With ``local_negatives`` (e.g. :class:`~torchrl_voila.objectives.likelihood_negatives.PoseShift`)
+a third term makes each ``o_i`` pick its ``s'_i`` among ``K`` displaced copies of it: the
+comparison of nearby states that a filter makes and random in-batch negatives almost never
+offer. Its optimum and how it combines with the in-batch terms: docs/voila.md, "The optimum
+of clustered InfoNCE".
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import torch
 import torch.nn.functional as F
@@ -41,11 +48,20 @@ class ContrastiveLikelihoodLoss(_VOiLALoss):
         direction: ``"both"`` (default), ``"observations"`` (each ``(s', a)`` picks its ``o``
             among the batch's observations) or ``"states"`` (each ``o`` picks its ``(s', a)``).
         reduction: ``"mean"`` (default), ``"sum"`` or ``"none"`` over the batch.
+        local_negatives: ``f(next_state [N, S], generator) -> [N, K, S]``, displaced copies of
+            each state scored against its own observation (default ``None``: no local term).
+        local_weight: the local term's weight (default 1).
+        nll_weight: weight of the negative log-likelihood ``-l(s'_i, a_i, o_i)`` of the matching
+            tuples (default 0): maximum likelihood, for a likelihood whose ``l`` is a normalised
+            log-density (``LikelihoodModel(form="gaussian")``); an unnormalised ``l`` would grow
+            without bound under it.
+        generator: the random stream of ``local_negatives`` (default: torch's global one).
 
     Reads ``next_state`` ``[*B, S]``, ``action`` ``[*B]``, ``observation`` ``[*B, O]``
     (flattened to ``N = prod(B)`` rows, rows masked out by TorchRL's validity mask dropped;
     ``N >= 2``); writes ``"loss_likelihood"`` and ``"likelihood_accuracy"`` (how often the
-    matching tuple has the top score, detached).
+    matching tuple has the top score, detached), and with local negatives
+    ``"likelihood_local_accuracy"`` (how often ``s'`` scores above all its displaced copies).
 
     Examples:
         >>> from torchrl_voila.modules import LikelihoodModel
@@ -55,6 +71,11 @@ class ContrastiveLikelihoodLoss(_VOiLALoss):
         >>> out = loss(td)
         >>> sorted(out.keys())
         ['likelihood_accuracy', 'loss_likelihood']
+        >>> noisy = lambda s, gen: s.unsqueeze(1) + torch.randn(6, 4, 2, generator=gen)  # K = 4 copies
+        >>> local = ContrastiveLikelihoodLoss(LikelihoodModel(2, 3, 2, hidden_dim=8), local_negatives=noisy,
+        ...                                   generator=torch.Generator().manual_seed(0))
+        >>> sorted(local(td).keys())
+        ['likelihood_accuracy', 'likelihood_local_accuracy', 'loss_likelihood']
     """
 
     @dataclass
@@ -76,12 +97,26 @@ class ContrastiveLikelihoodLoss(_VOiLALoss):
     loss_key = "loss_likelihood"
     metric_keys = ("likelihood_accuracy",)
 
-    def __init__(self, likelihood: LikelihoodModel, *, direction: str = "both", reduction: str = "mean") -> None:
+    def __init__(self, likelihood: LikelihoodModel, *, direction: str = "both", reduction: str = "mean",
+                 local_negatives: Callable | None = None, local_weight: float = 1.0, nll_weight: float = 0.0,
+                 generator: torch.Generator | None = None) -> None:
         super().__init__(reduction=reduction)
         if direction not in _DIRECTIONS:
             raise ValueError(f"ContrastiveLikelihoodLoss: direction must be one of {_DIRECTIONS}, got {direction!r}")
+        if not local_weight >= 0 or not nll_weight >= 0:
+            raise ValueError(f"ContrastiveLikelihoodLoss: local_weight and nll_weight must be >= 0, got {local_weight}, "
+                             f"{nll_weight}")
+        if nll_weight and getattr(likelihood, "form", "joint") != "gaussian":
+            raise ValueError("ContrastiveLikelihoodLoss: nll_weight needs a normalised likelihood "
+                             "(LikelihoodModel(form='gaussian')); a joint MLP's l is unbounded above")
+        self.nll_weight = float(nll_weight)
         self.likelihood = likelihood
         self.direction = direction
+        self.local_negatives = local_negatives
+        self.local_weight = float(local_weight)
+        self.rng = generator
+        if local_negatives is not None:
+            self.metric_keys = ("likelihood_accuracy", "likelihood_local_accuracy")
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         mask = self._valid_mask(tensordict)
@@ -111,6 +146,26 @@ class ContrastiveLikelihoodLoss(_VOiLALoss):
             terms.append(F.cross_entropy(logits.t(), labels, reduction="none"))
             hits.append(logits.argmax(0) == labels)
         per_tuple = torch.stack(terms).mean(0)
-        loss = self._reduce_loss(per_tuple)
-        accuracy = torch.stack(hits).float().mean().detach()
-        return TensorDict({self.loss_key: loss, "likelihood_accuracy": accuracy}, batch_size=[])
+        if self.nll_weight:
+            per_tuple = per_tuple - self.nll_weight * logits.diagonal()
+        out = {"likelihood_accuracy": torch.stack(hits).float().mean().detach()}
+        if self.local_negatives is not None:
+            local = self._local_term(next_state, action, observation)
+            per_tuple = per_tuple + self.local_weight * local[0]
+            out["likelihood_local_accuracy"] = local[1]
+        out[self.loss_key] = self._reduce_loss(per_tuple)
+        return TensorDict(out, batch_size=[])
+
+    def _local_term(self, next_state, action, observation) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per tuple: the cross-entropy of ``s'`` among itself and its displaced copies, and the hit rate."""
+        copies = self.local_negatives(next_state, self.rng)  # [N, K, S]
+        if copies.dim() != 3 or copies.shape[0] != next_state.shape[0] or copies.shape[-1] != next_state.shape[-1]:
+            raise POMDPInputError(
+                f"ContrastiveLikelihoodLoss: local_negatives must return [N, K, {next_state.shape[-1]}] for "
+                f"{next_state.shape[0]} states, got {tuple(copies.shape)}"
+            )
+        candidates = torch.cat([next_state.unsqueeze(1), copies.detach()], 1)  # the true state is candidate 0
+        logits = self.likelihood.grouped_logits(candidates, action, observation)  # [N, K + 1]
+        labels = torch.zeros(logits.shape[0], dtype=torch.long, device=logits.device)
+        hits = (logits[:, 1:].max(1).values < logits[:, 0]).float().mean().detach()
+        return F.cross_entropy(logits, labels, reduction="none"), hits

@@ -64,6 +64,9 @@ STAGE_FIELDS = {
     TRANSITION_STAGE: _OPTIMISATION + ("batch_size", "transition_change_share", "transition_input"),
 }
 
+#: The likelihood's local-negative fields, recorded in its provenance only when they are used.
+LOCAL_NEGATIVE_FIELDS = ("likelihood_local_negatives", "likelihood_local_shift", "likelihood_local_turn")
+
 
 @dataclasses.dataclass
 class TrainingConfig:
@@ -116,6 +119,21 @@ class TrainingConfig:
     #: (modules.LikelihoodEnsemble; 1: a single LikelihoodModel). Costs that many times the
     #: likelihood's training and evaluation time.
     likelihood_ensemble: int = 3
+    #: displaced copies of each tuple's ``s'`` (its planar pose moved; objectives.PoseShift) that
+    #: its observation must rank below ``s'``, a term beside in-batch InfoNCE (0: none), and the
+    #: standard deviation of the offset draws in position (data units) and heading (rad)
+    #: (docs/voila.md, "Local negatives")
+    likelihood_local_negatives: int = 0
+    #: ``"joint"`` (an MLP of ``(s', a, o)``) or ``"gaussian"`` (an MLP of ``(s', a)`` predicting a
+    #: diagonal Gaussian over the standardised observation; modules.LikelihoodModel)
+    likelihood_form: str = "joint"
+    #: state leaves whose features the likelihood's Fourier features see (empty: every feature),
+    #: e.g. ``("position", "orientation")`` for a camera that sees the pose and not the velocities
+    likelihood_fourier_keys: tuple = ()
+    #: weight of the matching tuples' negative log-likelihood beside InfoNCE (gaussian form only; 0: none)
+    likelihood_nll_weight: float = 0.0
+    likelihood_local_shift: float = 0.5
+    likelihood_local_turn: float = 0.35
     #: random Fourier features of the state that the denoisers and generators are conditioned
     #: on (0: raw inputs): a wall makes f_T a step function of the state (blocked or moved).
     #: Low frequencies generalise best to held-out states (docs/voila.md, "Fourier features
@@ -167,6 +185,10 @@ class TrainingConfig:
         if not channels or min(channels) < 1:
             raise ValueError(f"autoencoder_channels must be a non-empty list of positive widths, got "
                              f"{self.autoencoder_channels!r}")
+        keys = self.likelihood_fourier_keys
+        if isinstance(keys, str):  # a command line's "position,orientation"
+            keys = [part for part in keys.replace(" ", "").split(",") if part]
+        self.likelihood_fourier_keys = tuple(str(key) for key in keys)
         self.autoencoder_channels = channels  # one form (a tuple of ints), so provenance compares alike
         for field in ("diffusion_steps", "distill_steps", "likelihood_steps", "autoencoder_steps", "transition_steps",
                       "distill_noise_draws", "sampler_fourier_features", "likelihood_fourier_features"):
@@ -177,6 +199,16 @@ class TrainingConfig:
                       "likelihood_cluster_size", "likelihood_neighbour_pool", "likelihood_ensemble"):
             if int(getattr(self, field)) < 1:
                 raise ValueError(f"{field} must be >= 1, got {getattr(self, field)}")
+        if self.likelihood_form not in ("joint", "gaussian"):
+            raise ValueError(f"likelihood_form must be 'joint' or 'gaussian', got {self.likelihood_form!r}")
+        if not self.likelihood_nll_weight >= 0 or (self.likelihood_nll_weight and self.likelihood_form != "gaussian"):
+            raise ValueError(f"likelihood_nll_weight must be >= 0, and 0 unless likelihood_form='gaussian'; got "
+                             f"{self.likelihood_nll_weight} with {self.likelihood_form!r}")
+        if int(self.likelihood_local_negatives) < 0:
+            raise ValueError(f"likelihood_local_negatives must be >= 0, got {self.likelihood_local_negatives}")
+        if not (self.likelihood_local_shift >= 0 and self.likelihood_local_turn >= 0):
+            raise ValueError(f"likelihood_local_shift and likelihood_local_turn must be >= 0, got "
+                             f"{self.likelihood_local_shift} and {self.likelihood_local_turn}")
         if self.likelihood_batch_size < 2:
             raise ValueError(f"likelihood_batch_size must be >= 2 (in-batch negatives), got {self.likelihood_batch_size}")
         for field in ("sampler_fourier_scale", "likelihood_fourier_scale", "learning_rate"):
@@ -213,6 +245,14 @@ def stage_config(config: TrainingConfig, stage: str) -> tuple[dict, str]:
     if stage in STAGES and config.observation_model == "categorical":
         # recorded only when it is not the model every earlier run trained (their checkpoints stay valid)
         fields["observation_model"] = "categorical"
+    if stage == "likelihood" and config.likelihood_local_negatives:  # likewise: only when on
+        fields.update({name: getattr(config, name) for name in LOCAL_NEGATIVE_FIELDS})
+    if stage == "likelihood" and config.likelihood_form != "joint":
+        fields["likelihood_form"] = config.likelihood_form
+    if stage == "likelihood" and config.likelihood_fourier_keys:
+        fields["likelihood_fourier_keys"] = list(config.likelihood_fourier_keys)
+    if stage == "likelihood" and config.likelihood_nll_weight:
+        fields["likelihood_nll_weight"] = config.likelihood_nll_weight
     return fields, hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()
 
 
@@ -338,6 +378,8 @@ def build_networks(state_dim: int, observation_dim: int, num_actions: int, confi
                                              fourier_features=config.likelihood_fourier_features,
                                              fourier_scale=config.likelihood_fourier_scale)),
     }
+    if config.likelihood_form != "joint":  # older runs' saved kwargs stay as they were
+        specs["likelihood"][1]["form"] = config.likelihood_form
     if num_observation_keys is not None:
         from torchrl_voila.modules.observation_classifier import ObservationClassifier
 

@@ -62,7 +62,8 @@ def _stage_seed(config: TrainingConfig, stage: str, purpose: int) -> int:
 
 
 # ---------------------------------------------------------------------------- one stage
-def _stage_losses(stage: str, nets: dict, teachers: dict, config: TrainingConfig, loss_rng: torch.Generator):
+def _stage_losses(stage: str, nets: dict, teachers: dict, config: TrainingConfig, loss_rng: torch.Generator,
+                  state_codec=None):
     from torchrl_voila.objectives import (
         AutoencoderLoss,
         ContrastiveLikelihoodLoss,
@@ -109,9 +110,18 @@ def _stage_losses(stage: str, nets: dict, teachers: dict, config: TrainingConfig
     models = {"likelihood": nets["likelihood"]} if members is None else {
         f"likelihood{k}": member for k, member in enumerate(members)
     }
+    local = None
+    if config.likelihood_local_negatives:
+        from torchrl_voila.objectives.likelihood_negatives import PoseShift
+
+        if state_codec is None:
+            raise ValueError("likelihood_local_negatives needs the state codec (train_stage(state_codec=...))")
+        local = PoseShift(state_codec, count=config.likelihood_local_negatives, shift=config.likelihood_local_shift,
+                          turn=config.likelihood_local_turn)
     out = {}
     for name, model in models.items():
-        out[name] = ContrastiveLikelihoodLoss(model)
+        out[name] = ContrastiveLikelihoodLoss(model, local_negatives=local, nll_weight=config.likelihood_nll_weight,
+                                              generator=loss_rng)
         out[name].set_keys(next_state="next_state", action="action", observation="observation")
     return out
 
@@ -167,12 +177,14 @@ def train_stage(
     progress: bool,
     on_step: Callable | None,
     provenance: dict | None = None,
+    state_codec=None,
 ) -> dict:
     """Train ``stage``'s networks (in ``nets``) on ``data`` to ``config.steps(stage)`` steps.
 
     ``teachers`` holds the frozen denoisers (and their checkpoint step) for ``distill``;
     ``checkpoint`` is the stage's last checkpoint to resume from (``None``: start at step 0);
-    ``provenance`` is written into every checkpoint. Returns the stage's steps, wall time,
+    ``provenance`` is written into every checkpoint; ``state_codec`` (the codec of the states'
+    vectors) is needed by the likelihood's local negatives. Returns the stage's steps, wall time,
     steps/s and last metrics. Raises :class:`TrainingDivergedError` on a non-finite loss.
     """
     device = torch.device(config.device)
@@ -185,7 +197,7 @@ def train_stage(
     # the sampler draws row indices of the (CPU) storage; encoded minibatches go to the device
     sample_rng = _generator(_stage_seed(config, stage, 1), "cpu")
     loss_rng = _generator(_stage_seed(config, stage, 2), device)
-    losses = _stage_losses(stage, nets, teachers, config, loss_rng)
+    losses = _stage_losses(stage, nets, teachers, config, loss_rng, state_codec)
     precompute_start = time.perf_counter()
     if stage == "distill" and config.distill_noise_draws > 0:
         data = _distillation_set(data, losses, config, progress)

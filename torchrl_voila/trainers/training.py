@@ -375,7 +375,7 @@ def _run_stages(data_dir, run, manifest, task_model, stage, config, resume, prog
             fit_stage_normalization(nets, data, name)
         result = train_stage(
             name, data, nets, teachers, config, run.checkpoint_path(name), checkpoint, loggers, progress, on_step,
-            provenance=provenance,
+            provenance=provenance, state_codec=codecs.input,
         )
         summary["stages"][name] = result
         for below in (b for b in stages if name in _upstream(b, stages)):
@@ -428,6 +428,8 @@ def _run_stages(data_dir, run, manifest, task_model, stage, config, resume, prog
                                categorical_transition and config.transition_input == "classes"
                                and codecs.input.is_discrete) else None)
     nets.update({name: net for name, (net, _) in built.items()})
+    if config.likelihood_fourier_keys and hasattr(nets["likelihood"], "restrict_state_fourier"):
+        nets["likelihood"].restrict_state_fourier(_leaf_features(state_codec, config.likelihood_fourier_keys))
     network_kwargs.update({name: kwargs for name, (_, kwargs) in built.items()})
     if num_keys is not None:
         for start in range(0, len(data), CHUNK_ROWS):
@@ -438,6 +440,19 @@ def _run_stages(data_dir, run, manifest, task_model, stage, config, resume, prog
         run_stage(name, data, nets)
     return _finish(run, summary, summary_path, record, stages, nets, encoder, network_kwargs, task_model, manifest,
                    config, device, verbose)
+
+
+def _leaf_features(codec: SpecCodec, keys) -> torch.Tensor:
+    """Bool ``[codec.dim]``: the features of the leaves ``keys`` (a key names a leaf or its last part)."""
+    flags, named = [], set()
+    for key, size in zip(codec.keys, codec.sizes):
+        name = key if isinstance(key, str) else key[-1]
+        flags += [name in keys] * size
+        named.add(name)
+    unknown = sorted(set(keys) - named)
+    if unknown:
+        raise ValueError(f"likelihood_fourier_keys {unknown} are not state leaves; the state has {sorted(named)}")
+    return torch.tensor(flags, dtype=torch.bool)
 
 
 def _observation_ids(task_model, observations: torch.Tensor) -> torch.Tensor:
