@@ -15,6 +15,13 @@ side by side:
   offset (1.60 m for the default grid), a perfect one 0;
 - ``margin``: the median of ``score(s') - max score(displaced)`` (nats; > 0 when ``s'`` is first).
 
+With ``--encoder-ceiling`` a third pair of columns scores the copies by the model's own encoder:
+``-|E(render(s'')) - E(o)|^2 / (2 sigma^2)``, the rendered noise-free frame of each copy encoded,
+``sigma^2`` per latent feature the mean of ``|E(render(s')) - E(o)|^2 / latent_dim`` over the
+frames (the pixel noise as the latent sees it). It is what a likelihood on that latent could
+reach if it knew the renderer: near the exact model's figures the latent holds the pose, and
+a learned likelihood far below them has not learned it.
+
 The learned model is scored as the filter scores particles (``observation_log_prob``: the
 frame encoded by the model's encoder, ``likelihood_exponent`` of ``--likelihood-exponent``,
 default 1, so the numbers are the likelihood as trained), the exact model by its own
@@ -25,6 +32,7 @@ Usage::
     python benchmarks/learned_localisation.py --run RUN --problem legged_navigation --frames 60 --configs 1 2 3
     python benchmarks/learned_localisation.py --run RUN --frames 20 --configs 1 --no-exact   # learned only
     python benchmarks/learned_localisation.py --run RUN --json out.json                      # also write the numbers
+    python benchmarks/learned_localisation.py --run RUN --encoder-ceiling                    # what the latent allows
 """
 from __future__ import annotations
 
@@ -99,6 +107,24 @@ def localisation(model, next_state, action, observation, grid: torch.Tensor, chu
         model.observation_log_prob(candidates[i:i + chunk], act[i:i + chunk], obs[i:i + chunk], validate=False)
         for i in range(0, n * c, chunk)
     ]).reshape(n, c).double()
+    return _summary(scores, grid)
+
+
+def encoder_ceiling(task, model, next_state, action, observation, grid: torch.Tensor, chunk: int = 4096) -> dict:
+    """:func:`localisation`'s summary for the latent-distance score of rendered copies (module docstring)."""
+    n, c = action.shape[0], grid.shape[0]
+    candidates = displaced(next_state, grid).reshape(n * c)
+    with torch.no_grad():
+        latent = torch.cat([model.encode_observation(task.render_frames(candidates[i:i + chunk]))
+                            for i in range(0, n * c, chunk)]).reshape(n, c, -1)
+        real = model.encode_observation(observation)
+    squared = (latent - real.unsqueeze(1)).square().sum(-1).double()  # [N, C]
+    sigma2 = squared[:, 0].mean() / latent.shape[-1]
+    return _summary(-squared / (2 * sigma2), grid)
+
+
+def _summary(scores: torch.Tensor, grid: torch.Tensor) -> dict:
+    """``first_pct``, ``expected_error_m``, ``median_margin_nats`` of scores ``[N, C]`` (candidate 0 true)."""
     distance = grid[:, :2].double().norm(dim=-1)  # [C]
     weights = scores.softmax(-1)
     margin = scores[:, 0] - scores[:, 1:].max(-1).values
@@ -124,6 +150,8 @@ def main(argv=None) -> dict:
                         help="heading offsets (rad), 0 among them")
     parser.add_argument("--likelihood-exponent", type=float, default=1.0)
     parser.add_argument("--no-exact", action="store_true", help="skip the exact model (it renders every candidate)")
+    parser.add_argument("--encoder-ceiling", action="store_true",
+                        help="also score the copies by the latent distance of their encoded renderings")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", type=Path, default=None, help="also write the numbers here")
     args = parser.parse_args(argv)
@@ -139,7 +167,7 @@ def main(argv=None) -> dict:
     print(f"{path}: {args.frames} frames per configuration, {grid.shape[0]} poses each "
           f"(the true one and {grid.shape[0] - 1} displaced); likelihood exponent {args.likelihood_exponent:g}")
     print(f"{'config':>6} | {'learned first %':>15} {'error m':>8} {'margin':>7} | {'exact first %':>13} {'error m':>8} "
-          f"{'margin':>7}")
+          f"{'margin':>7}" + (f" | {'encoder first %':>15} {'error m':>8} {'margin':>7}" if args.encoder_ceiling else ""))
     for config in args.configs:
         task, next_state, action, observation = fresh_frames(args.problem, config, args.frames,
                                                              args.seed * 1000 + config, problem_kwargs)
@@ -147,13 +175,17 @@ def main(argv=None) -> dict:
         row = {"learned": localisation(learned, next_state, action, observation, grid)}
         if not args.no_exact:
             row["exact"] = localisation(task, next_state, action, observation, grid)
+        if args.encoder_ceiling:
+            row["encoder_ceiling"] = encoder_ceiling(task, learned, next_state, action, observation, grid)
         results["configs"][config] = row
-        exact = row.get("exact")
-        cells = [f"{row['learned']['first_pct']:15.1f} {row['learned']['expected_error_m']:8.2f} "
-                 f"{row['learned']['median_margin_nats']:7.2f}"]
-        cells.append(f"{exact['first_pct']:13.1f} {exact['expected_error_m']:8.2f} {exact['median_margin_nats']:7.2f}"
-                     if exact else f"{'-':>13} {'-':>8} {'-':>7}")
-        print(f"{config:>6} | {cells[0]} | {cells[1]}", flush=True)
+        cells = []
+        for name, width in (("learned", 15), ("exact", 13), ("encoder_ceiling", 15)):
+            part = row.get(name)
+            if part is None and name == "encoder_ceiling":
+                continue
+            cells.append(f"{part['first_pct']:{width}.1f} {part['expected_error_m']:8.2f} {part['median_margin_nats']:7.2f}"
+                         if part else f"{'-':>{width}} {'-':>8} {'-':>7}")
+        print(f"{config:>6} | " + " | ".join(cells), flush=True)
     print(f"(a flat score's error: {float(grid[:, :2].norm(dim=-1).mean()):.2f} m)")
     if args.json is not None:
         atomic_write_json(args.json, results)
