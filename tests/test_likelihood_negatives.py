@@ -123,12 +123,15 @@ def test_local_term_reports_its_accuracy_and_checks_the_copies_shape():
         bad(td)
 
 
-def test_gaussian_form_learns_the_sensor_by_maximum_likelihood():
+@pytest.mark.parametrize("form", ["gaussian", "gaussian_shared"])
+def test_gaussian_form_learns_the_sensor_by_maximum_likelihood(form):
     torch.manual_seed(0)
-    model = LikelihoodModel(3, 1, 3, hidden_dim=32, num_layers=2, form="gaussian")
+    model = LikelihoodModel(3, 1, 3, hidden_dim=32, num_layers=2, form=form)
     model.fit_normalization(*_room(2000, torch.Generator().manual_seed(1)))
     loss = ContrastiveLikelihoodLoss(model, nll_weight=1.0)
-    _train(loss, model, 600, torch.Generator().manual_seed(3), batch=64)
+    # a shared log-scale is one parameter per feature: Adam moves it by about lr per step, and
+    # the sensor's 0.05 is log-scale -4 in standardised units, so that form needs more steps
+    _train(loss, model, 600 if form == "gaussian" else 2000, torch.Generator().manual_seed(3), batch=64)
     state = torch.tensor([[2.0, 5.0, 5.0], [2.1, 5.0, 5.0], [7.0, 5.0, 5.0]])
     observation = torch.tensor([[2.0, 5.0, 5.0]])
     with torch.no_grad():

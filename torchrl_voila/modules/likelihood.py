@@ -18,8 +18,8 @@ from torchrl_voila.modules.trunk import ConditionalMLP, _check_features, _Wrappa
 __all__ = ["LIKELIHOOD_FORMS", "LikelihoodEnsemble", "LikelihoodModel"]
 
 
-#: the forms of :class:`LikelihoodModel`
-LIKELIHOOD_FORMS = ("joint", "gaussian")
+#: the forms of :class:`LikelihoodModel` (``"gaussian_shared"``: one scale per observation feature)
+LIKELIHOOD_FORMS = ("joint", "gaussian", "gaussian_shared")
 
 
 class LikelihoodModel(_Wrappable):
@@ -31,7 +31,8 @@ class LikelihoodModel(_Wrappable):
     ``l = -1/2 sum(((o - mu) / exp(rho))^2) - sum(rho)`` (the log-density up to a constant). The
     network then learns what ``s'`` should look like, as a regression, instead of a comparison
     of every state with every observation; ``o`` enters only through that distance, so its
-    Fourier features are not used.
+    Fourier features are not used. ``form="gaussian_shared"`` learns one log-scale per feature,
+    shared by every state (a homoscedastic sensor), instead of ``rho(s', a)``.
 
     Examples:
         >>> lik = LikelihoodModel(state_dim=3, num_actions=2, obs_dim=4, hidden_dim=16)
@@ -72,11 +73,14 @@ class LikelihoodModel(_Wrappable):
         self.state_dim, self.num_actions, self.obs_dim = int(state_dim), int(num_actions), int(obs_dim)
         self.fourier_features = int(fourier_features)
         extra = 2 * self.fourier_features
-        gaussian = form == "gaussian"
+        gaussian = form != "joint"
+        outputs = {"joint": 1, "gaussian": 2 * obs_dim, "gaussian_shared": obs_dim}[form]
         self.net = ConditionalMLP(
-            0 if gaussian else obs_dim + extra, 2 * obs_dim if gaussian else 1, num_actions=num_actions,
+            0 if gaussian else obs_dim + extra, outputs, num_actions=num_actions,
             cond_dim=state_dim + extra if state_dim else 0, hidden_dim=hidden_dim, num_layers=num_layers,
         )
+        if form == "gaussian_shared":
+            self.log_scale = nn.Parameter(torch.zeros(obs_dim))
         # Random Fourier features of the standardised inputs (fixed, part of the state_dict):
         # a sharp sensor makes l vary over a few hundredths of a standard deviation, which a
         # plain MLP on raw inputs smooths over.
@@ -128,14 +132,17 @@ class LikelihoodModel(_Wrappable):
     def _gaussian_logits(self, state_part: torch.Tensor, observation: torch.Tensor) -> torch.Tensor:
         """The gaussian form's ``l`` from the first layer's ``(s', a)`` part ``[..., H]`` and the
         observation ``[..., obs_dim]`` (broadcast against each other)."""
-        mean, log_scale = self.net.run_body(state_part).chunk(2, dim=-1)
+        if self.form == "gaussian_shared":
+            mean, log_scale = self.net.run_body(state_part), self.log_scale
+        else:
+            mean, log_scale = self.net.run_body(state_part).chunk(2, dim=-1)
         log_scale = log_scale.clamp(*self.log_scale_bounds)
         z = (self.observation_normalizer.normalize(observation) - mean) * torch.exp(-log_scale)
         return -0.5 * z.square().sum(-1) - log_scale.sum(-1)
 
     def forward(self, next_state, action, observation) -> torch.Tensor:
         self._check(next_state, action, observation)
-        if self.form == "gaussian":
+        if self.form != "joint":
             return self._gaussian_logits(self.state_projection(next_state) + self.net.action_embedding(action), observation)
         h = self.state_projection(next_state) + self.net.action_embedding(action) + self.observation_projection(observation)
         return self.net.run_body(h).squeeze(-1)
@@ -154,7 +161,7 @@ class LikelihoodModel(_Wrappable):
             )
         self._check(next_state, action, observation, obs_batch=observation.shape[:1])
         state_part = self.state_projection(next_state) + self.net.action_embedding(action)  # [N, H]
-        if self.form == "gaussian":
+        if self.form != "joint":
             return self._gaussian_logits(state_part.unsqueeze(1), observation.unsqueeze(0))
         obs_part = self.observation_projection(observation)  # [M, H]
         return self.net.run_body(state_part.unsqueeze(1) + obs_part.unsqueeze(0)).squeeze(-1)
@@ -178,7 +185,7 @@ class LikelihoodModel(_Wrappable):
             True
         """
         state_part = self.state_projection(next_state)
-        if self.form == "gaussian":
+        if self.form != "joint":
             h = state_part + self.net.action_embedding(action).unsqueeze(-2)
             return self._gaussian_logits(h, observation.unsqueeze(-2))
         shared = self.shared_projection(action, observation).unsqueeze(-2)

@@ -106,7 +106,7 @@ class ContrastiveLikelihoodLoss(_VOiLALoss):
         if not local_weight >= 0 or not nll_weight >= 0:
             raise ValueError(f"ContrastiveLikelihoodLoss: local_weight and nll_weight must be >= 0, got {local_weight}, "
                              f"{nll_weight}")
-        if nll_weight and getattr(likelihood, "form", "joint") != "gaussian":
+        if nll_weight and getattr(likelihood, "form", "joint") == "joint":
             raise ValueError("ContrastiveLikelihoodLoss: nll_weight needs a normalised likelihood "
                              "(LikelihoodModel(form='gaussian')); a joint MLP's l is unbounded above")
         self.nll_weight = float(nll_weight)

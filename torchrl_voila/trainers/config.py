@@ -124,8 +124,9 @@ class TrainingConfig:
     #: standard deviation of the offset draws in position (data units) and heading (rad)
     #: (docs/voila.md, "Local negatives")
     likelihood_local_negatives: int = 0
-    #: ``"joint"`` (an MLP of ``(s', a, o)``) or ``"gaussian"`` (an MLP of ``(s', a)`` predicting a
-    #: diagonal Gaussian over the standardised observation; modules.LikelihoodModel)
+    #: ``"joint"`` (an MLP of ``(s', a, o)``), ``"gaussian"`` (an MLP of ``(s', a)`` predicting a
+    #: diagonal Gaussian over the standardised observation) or ``"gaussian_shared"`` (its mean only,
+    #: one scale per feature); modules.LikelihoodModel
     likelihood_form: str = "joint"
     #: state leaves whose features the likelihood's Fourier features see (empty: every feature),
     #: e.g. ``("position", "orientation")`` for a camera that sees the pose and not the velocities
@@ -199,9 +200,10 @@ class TrainingConfig:
                       "likelihood_cluster_size", "likelihood_neighbour_pool", "likelihood_ensemble"):
             if int(getattr(self, field)) < 1:
                 raise ValueError(f"{field} must be >= 1, got {getattr(self, field)}")
-        if self.likelihood_form not in ("joint", "gaussian"):
-            raise ValueError(f"likelihood_form must be 'joint' or 'gaussian', got {self.likelihood_form!r}")
-        if not self.likelihood_nll_weight >= 0 or (self.likelihood_nll_weight and self.likelihood_form != "gaussian"):
+        if self.likelihood_form not in ("joint", "gaussian", "gaussian_shared"):
+            raise ValueError(f"likelihood_form must be 'joint', 'gaussian' or 'gaussian_shared', got "
+                             f"{self.likelihood_form!r}")
+        if not self.likelihood_nll_weight >= 0 or (self.likelihood_nll_weight and self.likelihood_form == "joint"):
             raise ValueError(f"likelihood_nll_weight must be >= 0, and 0 unless likelihood_form='gaussian'; got "
                              f"{self.likelihood_nll_weight} with {self.likelihood_form!r}")
         if int(self.likelihood_local_negatives) < 0:
