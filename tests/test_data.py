@@ -255,6 +255,20 @@ def _start_x(folder) -> torch.Tensor:
     return data["state", "position"][first, 0]
 
 
+def test_collect_arg_sets_one_exploration_setting_and_keeps_the_others(tmp_path):
+    """`voila collect --collect-arg K=V` goes on top of the problem's exploration_kwargs."""
+    from torchrl_voila.cli.main import main
+
+    out = tmp_path / "data"
+    assert main(["collect", "--problem", "floor_positioning", "--transitions", "128", "--envs-per-worker", "8",
+                 "--frames-per-batch", "128", "--no-progress", "--collect-arg", "initial_x_range=[0.2,1.8]",
+                 "--out", str(out)]) == 0
+    assert read_manifest(out)["collection_kwargs"] == {"initial_x_range": [0.2, 1.8],
+                                                       "initial_y_range": [0.02, 0.48]}  # the exploration's own
+    start_x = _start_x(out)
+    assert ((start_x >= 0.2) & (start_x <= 1.8)).all() and ((start_x < 0.8) | (start_x > 1.2)).any()
+
+
 def test_collection_kwargs_shape_the_data_but_not_the_task(tmp_path):
     folder = tmp_path / "wide"
     wide = {"initial_x_range": [0.1, 1.9]}

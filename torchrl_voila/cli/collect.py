@@ -42,9 +42,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--problem-arg", action="append", metavar="KEY=VALUE", help="problem constructor argument")
     start = parser.add_mutually_exclusive_group()
     start.add_argument("--collect-arg", action="append", metavar="KEY=VALUE",
-                        help="problem constructor argument for collection only (e.g. a start region: "
-                             "initial_x_range=[0.1,1.9]); not inherited by models trained on the data "
-                             "(default: the problem's exploration_kwargs, or the data set's own when resuming)")
+                        help="problem constructor argument for collection only, on top of the problem's "
+                             "exploration_kwargs (e.g. wall_config=1,2 keeps LeggedNavigation's start-anywhere "
+                             "region; a start region: initial_x_range=[0.1,1.9]); not inherited by models trained "
+                             "on the data (default: the exploration_kwargs alone, or the data set's own when "
+                             "resuming)")
     start.add_argument("--task-start", action="store_true",
                         help="collect from the task's own initial belief instead of the problem's exploration start")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
@@ -56,8 +58,15 @@ def run(args: argparse.Namespace) -> int:
 
     # Fail before any worker starts, naming the flag; `voila`'s main prints one line.
     problem_kwargs = parse_problem_args(args.problem_arg)
-    collection_kwargs = parse_problem_args(args.collect_arg, "--collect-arg") if args.collect_arg else None
     build_model(args.problem, problem_kwargs, flag="--problem-arg")
+    collection_kwargs = None  # the library's default: the exploration start, or a resumed data set's own
+    if args.collect_arg:
+        from torchrl_voila.envs.registry import problem_class
+
+        # On top of the exploration start, not instead of it, so that `--collect-arg wall_config=1,2`
+        # keeps LeggedNavigation's start-anywhere region (its task start would leave most of the scene unseen).
+        collection_kwargs = {**problem_class(args.problem).exploration_kwargs,
+                             **parse_problem_args(args.collect_arg, "--collect-arg")}
     if collection_kwargs:
         build_model(args.problem, {**problem_kwargs, **collection_kwargs}, flag="--collect-arg")
     for flag, value in (("--transitions", args.transitions), ("--workers", args.workers),
