@@ -31,6 +31,16 @@ def test_unique_inverse_falls_back_where_composite_keys_overflow(monkeypatch):
         assert torch.equal(values.index_select(0, inverse), x)
 
 
+def test_other_dtypes_take_torchs_path(monkeypatch):
+    monkeypatch.setattr(sorting, "NUMPY_MIN_SIZE", 0)
+    # int32 composite keys would overflow (70000 * 70000 > 2**31): torch's unique, in its own dtype.
+    x = torch.randint(0, 70_000, (70_000,), dtype=torch.int32, generator=torch.Generator().manual_seed(0))
+    values, inverse = sorting.unique_inverse(x)
+    expected_values, expected_inverse = torch.unique(x, return_inverse=True)
+    assert values.dtype == torch.int32 and torch.equal(values, expected_values)
+    assert torch.equal(inverse, expected_inverse)
+
+
 @pytest.mark.parametrize("size,bound", [(10, 3), (7000, 2048)])
 def test_stable_sort_equals_torch_stable_sort(path, size, bound):
     x = torch.randint(0, bound, (size,), generator=torch.Generator().manual_seed(bound))

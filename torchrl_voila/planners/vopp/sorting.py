@@ -36,7 +36,8 @@ NUMPY_MIN_SIZE = 6000
 
 
 def _numpy_path(x: torch.Tensor) -> bool:
-    return x.device.type == "cpu" and x.numel() >= NUMPY_MIN_SIZE
+    # int64 only: the composite keys are int64 arithmetic (another dtype would overflow or change type).
+    return x.device.type == "cpu" and x.dtype == torch.int64 and x.numel() >= NUMPY_MIN_SIZE
 
 
 def _composite_sort(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
