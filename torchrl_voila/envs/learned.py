@@ -329,13 +329,13 @@ class LearnedPOMDPModel(LearnedInference, LearnedPersistence, POMDPModel):
     def _transition(self, state, action, generator):
         """``s' = f_T(s, a, tau * omega_T)`` for flat rows ``[N]`` (no observation drawn)."""
         n = action.shape[0]
-        state_vector = self.state_codec.encode(state)
         if self.categorical_transition:  # the classes of every dynamic leaf element, Gumbel noise scaled by tau
-            if self.transition_generator.input_encoding == "classes":
-                state_vector = self.state_codec.encode_class_onehot(state)
-            classes = self.transition_generator.sample(state_vector, action, temperature=self.transition_temperature,
+            head_input = (self.state_codec.encode_class_onehot(state) if self.transition_generator.input_encoding
+                          == "classes" else self.state_codec.encode(state))  # one encoding, the one the head reads
+            classes = self.transition_generator.sample(head_input, action, temperature=self.transition_temperature,
                                                        generator=generator)
             return self._complete_state(state, self.target_codec.decode_classes(classes))
+        state_vector = self.state_codec.encode(state)
         omega_t = self._noise(n, self.target_codec.dim, generator)
         if self.transition_temperature != 1.0:
             omega_t = omega_t * self.transition_temperature
