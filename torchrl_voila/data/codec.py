@@ -145,6 +145,17 @@ class SpecCodec:
         #: of its class layout, or ``None`` for a continuous leaf (see :meth:`class_layout`)
         self._classes = [self._leaf_classes(leaf, kind, width) for (_, leaf), (kind, width) in
                          zip(self.leaves, self.kinds)]
+        # The layout is fixed by the spec: built once here, not on every encode / decode (hot paths).
+        self._layout = None
+        self._class_starts = None  # int64 [E]: where each element's classes start in encode_class_onehot
+        if self.is_discrete:
+            self._layout = ClassLayout(
+                num_classes=tuple(int(c) for _, classes, _ in self._classes for c in classes.tolist()),
+                leaf_sizes=tuple(int(count) for count, _, _ in self._classes),
+                keys=tuple(self.keys),
+            )
+            counts = torch.tensor(self._layout.num_classes, dtype=torch.long)
+            self._class_starts = torch.cumsum(counts, 0) - counts
 
     @staticmethod
     def _leaf_classes(leaf: TensorSpec, kind: str, width: int):
@@ -193,14 +204,10 @@ class SpecCodec:
             >>> all(bool((back[k] == state[k]).all()) for k in ("cell", "bits", "x"))
             True
         """
-        if not self.is_discrete:
+        if self._layout is None:
             raise ValueError(f"SpecCodec.class_layout: leaves {self.continuous_keys} are continuous (not categorical, "
                              f"bits, one-hot, or integers bounded to at most {MAX_INTEGER_CLASSES} values)")
-        return ClassLayout(
-            num_classes=tuple(int(c) for _, classes, _ in self._classes for c in classes.tolist()),
-            leaf_sizes=tuple(int(count) for count, _, _ in self._classes),
-            keys=tuple(self.keys),
-        )
+        return self._layout
 
     def encode_classes(self, value: TensorDictBase) -> torch.Tensor:
         """``int64[*batch, E]``: the class index of every element (:meth:`class_layout`) of ``value``."""
@@ -235,10 +242,9 @@ class SpecCodec:
             tensor([[1., 0., 0., 0., 0., 1.]])
         """
         classes = self.encode_classes(value)
-        counts = torch.tensor(self.class_layout().num_classes, device=classes.device)
-        starts = torch.cumsum(counts, 0) - counts
-        out = torch.zeros(*classes.shape[:-1], int(counts.sum()), device=classes.device)
-        return out.scatter_(-1, classes + starts, 1.0)
+        width = sum(self._layout.num_classes)
+        out = torch.zeros(*classes.shape[:-1], width, device=classes.device)
+        return out.scatter_(-1, classes + self._class_starts.to(classes.device), 1.0)
 
     def decode_classes(self, classes: torch.Tensor) -> TensorDict | torch.Tensor:
         """Inverse of :meth:`encode_classes`: a TensorDict (a tensor for a non-composite spec)."""
