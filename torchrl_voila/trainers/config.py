@@ -66,6 +66,8 @@ STAGE_FIELDS = {
 
 #: The likelihood's local-negative fields, recorded in its provenance only when they are used.
 LOCAL_NEGATIVE_FIELDS = ("likelihood_local_negatives", "likelihood_local_shift", "likelihood_local_turn")
+#: The likelihood's other options and their "off" values: recorded in its provenance only when set.
+LIKELIHOOD_OPTION_DEFAULTS = {"likelihood_form": "joint", "likelihood_fourier_keys": (), "likelihood_nll_weight": 0.0}
 
 
 @dataclasses.dataclass
@@ -247,14 +249,13 @@ def stage_config(config: TrainingConfig, stage: str) -> tuple[dict, str]:
     if stage in STAGES and config.observation_model == "categorical":
         # recorded only when it is not the model every earlier run trained (their checkpoints stay valid)
         fields["observation_model"] = "categorical"
-    if stage == "likelihood" and config.likelihood_local_negatives:  # likewise: only when on
-        fields.update({name: getattr(config, name) for name in LOCAL_NEGATIVE_FIELDS})
-    if stage == "likelihood" and config.likelihood_form != "joint":
-        fields["likelihood_form"] = config.likelihood_form
-    if stage == "likelihood" and config.likelihood_fourier_keys:
-        fields["likelihood_fourier_keys"] = list(config.likelihood_fourier_keys)
-    if stage == "likelihood" and config.likelihood_nll_weight:
-        fields["likelihood_nll_weight"] = config.likelihood_nll_weight
+    if stage == "likelihood":  # likewise: the likelihood's options, each only when it is not off
+        if config.likelihood_local_negatives:
+            fields.update({name: getattr(config, name) for name in LOCAL_NEGATIVE_FIELDS})
+        for name, off in LIKELIHOOD_OPTION_DEFAULTS.items():
+            value = getattr(config, name)
+            if value != off:
+                fields[name] = list(value) if isinstance(value, tuple) else value  # as JSON holds it
     return fields, hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()
 
 
