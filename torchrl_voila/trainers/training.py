@@ -262,8 +262,9 @@ def train_voila(
         a stage is missing).
     """
     config = (config or TrainingConfig()).validate()
-    if stage != "all" and stage not in (IMAGE_STAGE,) + STAGES + (TRANSITION_STAGE,):
-        raise ValueError(f"stage must be 'all' or one of {(IMAGE_STAGE,) + STAGES + (TRANSITION_STAGE,)}, got {stage!r}")
+    known = (IMAGE_STAGE,) + STAGES + (TRANSITION_STAGE,)
+    if stage != "all" and stage not in known:
+        raise ValueError(f"stage must be 'all' or one of {known}, got {stage!r}")
     data_dir, run = Path(data_dir), _RunState(Path(run_dir))
     manifest = read_manifest(data_dir)
     run.dir.mkdir(parents=True, exist_ok=True)
