@@ -52,7 +52,8 @@ class POMDPModel(PicklableGenerators, abc.ABC):
     :attr:`discount`, :attr:`max_episode_steps`, and implement :meth:`_initial_belief` and
     :meth:`_step`; :meth:`_observation_log_prob` where the filter needs it (every problem
     here has one). Optional hooks: :meth:`_observation_key` (discrete observations),
-    :meth:`_leaf_value`, :meth:`_rejuvenate`, :meth:`_sample_task` with :attr:`task_spec`.
+    :meth:`_leaf_value`, :meth:`_leaf_option_values` with :attr:`num_leaf_options`,
+    :meth:`_rejuvenate`, :meth:`_sample_task` with :attr:`task_spec`.
 
     Examples:
         >>> from torchrl_voila.envs.problems import Tiger
@@ -104,6 +105,11 @@ class POMDPModel(PicklableGenerators, abc.ABC):
     #: an optimal policy (a full-information value); ``"lower"``, the value of a policy that can
     #: always be followed (so the belief's value is at least its mean); ``"none"``: neither.
     leaf_value_bound: str = "none"
+    #: How many commitment options :meth:`leaf_option_values` values (0: none declared). An
+    #: option is a policy the agent can follow without further information (FloorPositioning:
+    #: walk to the east end of the floor, or to the west end); VOPP's ``belief_leaf`` values a
+    #: node by the best option's mean over the node's belief, ``max_k mean_s V_k(s)``.
+    num_leaf_options: int = 0
 
     def __init__(self, *, device: torch.device | str = "cpu", seed: int | None = 0) -> None:
         self.device = torch.device(device)
@@ -355,6 +361,32 @@ class POMDPModel(PicklableGenerators, abc.ABC):
 
     def _leaf_value(self, state: TensorDict, depth, generator: torch.Generator) -> torch.Tensor:
         return self.random_rollout_value(state, self.rollout_depth, generator)
+
+    def leaf_option_values(self, state: TensorDictBase) -> torch.Tensor:
+        """Per-state values of the :attr:`num_leaf_options` commitment options, ``float32[..., K]``.
+
+        ``V_k(s)`` is the return from ``s`` of following option ``k``; a belief that must commit
+        now is worth ``max_k E_b[V_k(s)]``, a followable policy's value, where the full-information
+        :meth:`leaf_value` is ``E_b[max_k V_k(s)]``-like: high on a belief that does not yet know
+        which option is right.
+
+        Examples:
+            >>> from torchrl_voila.envs.problems import FloorPositioning
+            >>> model = FloorPositioning(seed=0)
+            >>> state = TensorDict({"position": torch.tensor([[1.0, 0.25], [1.0, 0.75]])}, batch_size=[2])
+            >>> model.leaf_option_values(state)     # east end: the bottom's goal, the top's wrong goal
+            tensor([[  68.5887, -100.0000],
+                    [-100.0000,   68.5887]])
+        """
+        if self.num_leaf_options < 1:
+            raise NotImplementedError(f"{self.name} declares no leaf options (num_leaf_options = 0)")
+        batch = state.batch_size
+        n = math.prod(batch)
+        return self._leaf_option_values(state.reshape(n)).reshape(*batch, self.num_leaf_options)
+
+    def _leaf_option_values(self, state: TensorDict) -> torch.Tensor:
+        """Flat hook of :meth:`leaf_option_values`: ``[N]`` states to ``[N, num_leaf_options]``."""
+        raise NotImplementedError(f"{self.name} declares no leaf options (num_leaf_options = 0)")
 
     def random_rollout_value(self, state: TensorDict, horizon: int, generator: torch.Generator) -> torch.Tensor:
         """Discounted return of a uniform-random policy for ``horizon`` steps (flat batch)."""

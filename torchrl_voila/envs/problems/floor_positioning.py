@@ -335,34 +335,69 @@ class FloorPositioning(POMDPModel):
         default geometry (a floor's stubs share one ``x``, so one detour suffices); with custom
         stubs where several block the same segment it is an optimistic estimate.
         """
-        goal = self.correct_goals[self.floor_index(position)]
-        direct = (goal - position).norm(dim=-1)
+        return self.path_length(position, self.correct_goals[self.floor_index(position)])
+
+    def path_length(self, position: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """Length of the walk ``position -> target`` (``[N, 2]`` each, on one floor), around a
+        free end of a blocking stub where one blocks the straight segment (see
+        :meth:`path_length_to_goal`)."""
+        direct = (target - position).norm(dim=-1)
         if self.stub_walls.shape[0] == 0:
             return direct
-        blocking = _crossed_walls(position, goal, self.stub_walls, axis=0)  # [N, S]
+        blocking = _crossed_walls(position, target, self.stub_walls, axis=0)  # [N, S]
         ends = self.free_stub_ends  # [E, 2]
         if ends.shape[0] == 0:  # no stub can be walked around
             return torch.where(blocking.any(-1), math.inf, direct)
-        legs = (ends - position[:, None]).norm(dim=-1) + (goal[:, None] - ends).norm(dim=-1)  # [N, E]
+        legs = (ends - position[:, None]).norm(dim=-1) + (target[:, None] - ends).norm(dim=-1)  # [N, E]
         # inf where no blocking stub has a free end
         detour = torch.where(blocking[:, self.free_end_stub], legs, math.inf).amin(-1)
         return torch.where(blocking.any(-1), detour, direct)
 
-    def _leaf_value(self, state, depth, generator):
-        # The particle's position, hence its floor, is known: value of walking straight (around
-        # a stub if one is in the way) to that floor's correct goal at full step length, an
-        # optimistic estimate. k = ceil((length - radius) / step) steps: k - 1 pay -1, the k-th
-        # pays +100, so V = -(1 - g^(k-1)) / (1 - g) + 100 g^(k-1). Goal (terminal) states: 0.
-        # Ignores depth and the episode's truncation.
-        position = state["position"]
-        length = self.path_length_to_goal(position)
+    def _walk_value(self, length: torch.Tensor, goal_reward: torch.Tensor | float) -> torch.Tensor:
+        # A walk of `length` at full step length into a goal disc paying `goal_reward`:
+        # k = ceil((length - radius) / step) steps, k - 1 pay -1, the k-th pays the goal, so
+        # V = -(1 - g^(k-1)) / (1 - g) + R g^(k-1).
         steps = torch.ceil((length - self.goal_radius).clamp(min=0.0) / self.step_size).clamp(min=1.0)
         g = self.discount
         paying = steps - 1.0
         if g < 1.0:
             discount_at_goal = torch.pow(g, paying)
-            value = STEP_REWARD * (1.0 - discount_at_goal) / (1.0 - g) + GOAL_REWARD * discount_at_goal
-        else:
-            value = STEP_REWARD * paying + GOAL_REWARD
+            return STEP_REWARD * (1.0 - discount_at_goal) / (1.0 - g) + goal_reward * discount_at_goal
+        return STEP_REWARD * paying + goal_reward
+
+    def _leaf_value(self, state, depth, generator):
+        # The particle's position, hence its floor, is known: value of walking straight (around
+        # a stub if one is in the way) to that floor's correct goal at full step length, an
+        # optimistic estimate. Goal (terminal) states: 0. Ignores depth and the episode's
+        # truncation.
+        position = state["position"]
+        value = self._walk_value(self.path_length_to_goal(position), GOAL_REWARD)
         in_correct, in_wrong = self._goal_membership(position)
         return torch.where(in_correct | in_wrong, 0.0, value).float()
+
+    #: Two commitment options (VOPP's ``belief_leaf``): walk to the east end of the floor, or to
+    #: the west end, without further information.
+    num_leaf_options = 2
+
+    def _leaf_option_values(self, state):
+        """``[N, 2]``: the value of walking to the east end's goal of the state's floor (``+100``
+        on the bottom floor, ``-100`` on the top), and to the west end's (``-100`` / ``+100``),
+        as in :meth:`_leaf_value` (around a stub where one is in the way). Goal states: 0.
+
+        On a belief split between the floors the best option's mean is low (a gamble on the
+        floor), where the full-information leaf is high: so a search on it values the moves
+        that tell the floors apart.
+        """
+        position = state["position"]
+        floor = self.floor_index(position)
+        bottom = floor == 0
+        # Goals at the east end (x = 2) and the west end (x = 0) of each floor.
+        east = torch.where(bottom.unsqueeze(-1), self.correct_goals[0], self.wrong_goals[1])
+        west = torch.where(bottom.unsqueeze(-1), self.wrong_goals[0], self.correct_goals[1])
+        sign = torch.where(bottom, 1.0, -1.0)
+        values = torch.stack([
+            self._walk_value(self.path_length(position, east), GOAL_REWARD * sign),
+            self._walk_value(self.path_length(position, west), -GOAL_REWARD * sign),
+        ], dim=-1)
+        in_correct, in_wrong = self._goal_membership(position)
+        return torch.where((in_correct | in_wrong).unsqueeze(-1), 0.0, values).float()

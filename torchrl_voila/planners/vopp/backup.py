@@ -32,6 +32,7 @@ import math
 
 import torch
 
+from torchrl_voila.planners.vopp.belief_leaf import commit_values
 from torchrl_voila.planners.vopp.tree import VOPPTree, edge_segments
 
 __all__ = ["LEAF_BOUNDS", "VALUE_BACKUPS", "backup_nodes", "backup_tree"]
@@ -53,7 +54,7 @@ LEAF_BOUNDS = ("none", "upper", "lower")
 
 
 def backup_nodes(tree: VOPPTree, nodes: torch.Tensor, *, eta: float, discount: float,
-                 value_backup: str = "soft", leaf_bound: str = "none") -> torch.Tensor:
+                 value_backup: str = "soft", leaf_bound: str = "none", belief_leaf: bool = False) -> torch.Tensor:
     """Back up the distinct ``nodes`` (their children's values must be current).
 
     Returns the value each node passes up to its parent: ``V(b)`` (eq. 3, ``"soft"``) or the
@@ -70,6 +71,11 @@ def backup_nodes(tree: VOPPTree, nodes: torch.Tensor, *, eta: float, discount: f
     upwards. ``"lower"`` (the leaf is the value of a policy that can always be followed, e.g.
     RockSample's walk east and exit) raises it to at least ``h(b)``. The node's own ``V`` and
     preferences are not changed.
+
+    ``belief_leaf`` (:mod:`~torchrl_voila.planners.vopp.belief_leaf`): a leaf node that
+    simulations arrived at is valued by its commitment value ``C(b) = max_k mean V_k`` instead
+    of the mean leaf value of the simulations that stopped there, and what any node passes up
+    is raised to at least ``C(b)`` (after ``leaf_bound``).
     """
     num = nodes.numel()
     num_actions = tree.num_actions
@@ -83,13 +89,16 @@ def backup_nodes(tree: VOPPTree, nodes: torch.Tensor, *, eta: float, discount: f
     leaf_count = tree.node_leaf_count.index_select(0, nodes)
     has_leaf = leaf_count > 0
     leaf_mean = tree.node_leaf_value_sum.index_select(0, nodes) / leaf_count.clamp(min=1)
+    if belief_leaf:
+        commit, known = commit_values(tree, nodes)
+        leaf_mean = torch.where(known, commit, leaf_mean)
     leaf_value = torch.where(has_leaf, leaf_mean, node_value)
 
     if edges.numel() == 0:  # only leaves
         tree.node_value.index_copy_(0, nodes, leaf_value)
         tree.node_default_preference.index_copy_(0, nodes, leaf_value + log_uniform)
         tree.node_value_ready.index_copy_(0, nodes, ready | has_leaf)
-        return leaf_value
+        return _raise_to_commit(leaf_value, commit, known) if belief_leaf else leaf_value
 
     visits = tree.edge_visits.index_select(0, edges)
     visited = visits > 0
@@ -138,7 +147,13 @@ def backup_nodes(tree: VOPPTree, nodes: torch.Tensor, *, eta: float, discount: f
             weight = torch.exp(eta_preference - top.index_select(0, owner)).mul_(visited)
         total = _segment_sum(weight * q, owner, num) / _segment_sum(weight, owner, num).clamp(min=1e-300)
         passed_up = torch.where(internal, total, leaf_value)
-    return _apply_leaf_bound(tree, nodes, passed_up, leaf_bound)
+    passed_up = _apply_leaf_bound(tree, nodes, passed_up, leaf_bound)
+    return _raise_to_commit(passed_up, commit, known) if belief_leaf else passed_up
+
+
+def _raise_to_commit(passed_up: torch.Tensor, commit: torch.Tensor, known: torch.Tensor) -> torch.Tensor:
+    # Committing now is a followable policy: a node is worth at least its commitment value.
+    return torch.where(known, torch.maximum(passed_up, commit), passed_up)
 
 
 def _apply_leaf_bound(tree: VOPPTree, nodes: torch.Tensor, passed_up: torch.Tensor, leaf_bound: str):
@@ -151,7 +166,7 @@ def _apply_leaf_bound(tree: VOPPTree, nodes: torch.Tensor, passed_up: torch.Tens
 
 
 def backup_tree(tree: VOPPTree, touched: list[torch.Tensor], *, eta: float, discount: float,
-                value_backup: str = "soft", leaf_bound: str = "none") -> None:
+                value_backup: str = "soft", leaf_bound: str = "none", belief_leaf: bool = False) -> None:
     """Back up ``touched[d]`` (distinct nodes of depth ``d``) from the deepest depth to the roots.
 
     After a node's value changes, its parent edge's ``sum_o N V`` moves by the difference of
@@ -176,7 +191,7 @@ def backup_tree(tree: VOPPTree, touched: list[torch.Tensor], *, eta: float, disc
         if nodes.numel() == 0:
             continue
         passed_up = backup_nodes(tree, nodes, eta=eta, discount=discount, value_backup=value_backup,
-                                 leaf_bound=leaf_bound)
+                                 leaf_bound=leaf_bound, belief_leaf=belief_leaf)
         if depth > 0:
             contribution = tree.node_visits.index_select(0, nodes) * passed_up
             delta = contribution - tree.node_contribution.index_select(0, nodes)

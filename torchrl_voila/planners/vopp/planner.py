@@ -139,6 +139,12 @@ class VOPPConfig:
             it, ``"lower"`` raises it to at least that; ``"none"`` (default) leaves it alone;
             ``"model"`` takes the model's declaration (``POMDPModel.leaf_value_bound``).
             Costs one leaf evaluation per simulated step.
+        belief_leaf: value a node by the best of the model's commitment options on the node's
+            belief, ``max_k mean V_k`` (``POMDPModel.num_leaf_options``;
+            :mod:`~torchrl_voila.planners.vopp.belief_leaf`), instead of the mean of its
+            simulations' leaf values, and pass up at least that. A model without options
+            cannot take it. Costs one option evaluation per simulated step (with progressive
+            widening, one likelihood per child and state of its edge in the level).
         reuse_tree: :class:`VOPPPlanner` starts each call from the subtree of the last
             search under the executed action and the received observation
             (:mod:`~torchrl_voila.planners.vopp.reuse`), instead of a fresh tree.
@@ -170,6 +176,7 @@ class VOPPConfig:
     reuse_tree: bool = False
     value_backup: str = "soft"
     leaf_bound: str = "none"
+    belief_leaf: bool = False
     widening_k: float = 1.0
     widening_alpha: float = 0.5
     max_nodes: int = 1 << 22
@@ -204,6 +211,8 @@ class VOPPConfig:
             raise ValueError(f"value_backup must be one of {VALUE_BACKUPS}, got {self.value_backup!r}")
         if self.leaf_bound not in (*LEAF_BOUNDS, "model"):
             raise ValueError(f"leaf_bound must be one of {(*LEAF_BOUNDS, 'model')}, got {self.leaf_bound!r}")
+        if not isinstance(self.belief_leaf, bool):
+            raise ValueError(f"belief_leaf must be True or False, got {self.belief_leaf!r}")
         if self.final_action not in FINAL_ACTIONS:
             raise ValueError(f"final_action must be one of {FINAL_ACTIONS}, got {self.final_action!r}")
         if not 0 <= self.root_uniform_share <= 1 or not 0 <= self.final_visit_floor <= 1:
@@ -456,6 +465,7 @@ def _plan(model, belief, config, generator, step_seconds=None, tree=None):
             max_nodes=config.max_nodes, max_edges=config.max_edges, device=device, dtype=config.dtype,
             observation_shape=tuple(model.observation_spec.shape) if widening else None,
             observation_dtype=model.observation_spec.dtype if widening else torch.float32,
+            num_leaf_options=model.num_leaf_options if config.belief_leaf else 0,
         )
     else:
         if (tree.num_roots, tree.num_actions, tree.widening) != (num_roots, model.num_actions, widening):
@@ -475,6 +485,10 @@ def _plan(model, belief, config, generator, step_seconds=None, tree=None):
     leaf_bound = model.leaf_value_bound if config.leaf_bound == "model" else config.leaf_bound
     if leaf_bound not in LEAF_BOUNDS:
         raise ValueError(f"{model.name}.leaf_value_bound must be one of {LEAF_BOUNDS}, got {leaf_bound!r}")
+    if config.belief_leaf and not 0 < model.num_leaf_options == tree.node_option_sum.shape[1]:
+        raise ValueError(
+            f"belief_leaf needs the model's commitment options, but {model.name} declares "
+            f"num_leaf_options = {model.num_leaf_options} (the tree holds {tree.node_option_sum.shape[1]})")
     backup_seconds = 0.0  # the last backup's duration: the search stops early enough for one
     while True:
         depth = min(int(config.depth_beta * iteration**config.depth_alpha) + 1, max_depth)
@@ -489,10 +503,11 @@ def _plan(model, belief, config, generator, step_seconds=None, tree=None):
         record = simulate(tree, model, state, sim_root, depth, eta=config.eta, generator=generator,
                           single_expansion=config.expansion == "single", widening_k=config.widening_k,
                           widening_alpha=config.widening_alpha, deadline=search_deadline, synchronize=synchronize,
-                          root_actions=first_actions, leaf_bound=leaf_bound != "none")
+                          root_actions=first_actions, leaf_bound=leaf_bound != "none",
+                          belief_leaf=config.belief_leaf)
         backup_start = time.perf_counter()
         backup_tree(tree, record.touched, eta=config.eta, discount=float(model.discount),
-                    value_backup=config.value_backup, leaf_bound=leaf_bound)
+                    value_backup=config.value_backup, leaf_bound=leaf_bound, belief_leaf=config.belief_leaf)
         # A NaN or infinite reward or leaf value reaches the roots' values in this backup: one
         # check per iteration instead of one per level.
         root_values = tree.node_value[:num_roots]

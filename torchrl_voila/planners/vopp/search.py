@@ -34,6 +34,7 @@ from tensordict import TensorDictBase
 
 from torchrl_voila.envs.validation import POMDPInputError
 from torchrl_voila.planners.vopp import sorting
+from torchrl_voila.planners.vopp.belief_leaf import add_option_values
 from torchrl_voila.planners.vopp.tree import (
     VOPPTree,
     add_edges,
@@ -284,6 +285,7 @@ def simulate(
     synchronize=None,
     root_actions: torch.Tensor | None = None,
     leaf_bound: bool = False,
+    belief_leaf: bool = False,
 ) -> SearchRecord:
     """Run one iteration's simulations from the roots to ``depth`` (or to termination).
 
@@ -294,8 +296,10 @@ def simulate(
     children by progressive widening (:mod:`~torchrl_voila.planners.vopp.widening`).
     ``root_actions`` (one per simulation) replaces the first level's sampled actions
     (:func:`allocate_root_actions`). With ``leaf_bound`` every simulation that arrives at a
-    node adds its leaf value to ``node_bound_sum`` (``VOPPConfig.leaf_bound``). Returns the
-    :class:`SearchRecord` the backup needs.
+    node adds its leaf value to ``node_bound_sum`` (``VOPPConfig.leaf_bound``). With
+    ``belief_leaf`` every level adds its arrivals' belief estimates of the model's commitment
+    options to ``node_option_sum`` (:mod:`~torchrl_voila.planners.vopp.belief_leaf`). Returns
+    the :class:`SearchRecord` the backup needs.
     """
     device = sim_root.device
     num_roots, num_actions = tree.num_roots, tree.num_actions
@@ -400,11 +404,17 @@ def simulate(
                 child = child.index_select(0, kept_keys.nonzero().squeeze(1))
         if widening:
             rows = alive if alive is not None else torch.arange(num_sims, device=device)
+            arrived_state, arrived_action = take_rows(next_state, rows), action.index_select(0, rows)
             source = resample_within_children(
-                model, sim_child, take_rows(next_state, rows), action.index_select(0, rows),
+                model, sim_child, arrived_state, arrived_action,
                 tree.node_observation.index_select(0, sim_child), created, generator,
             )
             child, inverse = torch.unique(sim_child, return_inverse=True)
+            if belief_leaf:
+                add_option_values(tree, model, sim_child, arrived_state, edge=edge.index_select(0, rows),
+                                  action=arrived_action)
+        elif belief_leaf:
+            add_option_values(tree, model, sim_child, next_state if alive is None else take_rows(next_state, alive))
 
         # N(b, a) (terminal outcomes included), the rewards, N(b, a, o).
         counted_edge = edge if counted is None else edge.index_select(0, counted)

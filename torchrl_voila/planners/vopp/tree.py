@@ -24,7 +24,10 @@ Index conventions (all ids are ``int64``, assigned in creation order, never reus
   stopped at the node, and ``node_contribution`` = the ``N(b) * V(b)`` last added to the parent
   edge's ``edge_child_value_sum`` (so a backup updates the sum by a difference);
   ``node_bound_sum``, the leaf values of every simulation that arrived at the node, only
-  with ``VOPPConfig.leaf_bound`` (its mean bounds the value the node passes up).
+  with ``VOPPConfig.leaf_bound`` (its mean bounds the value the node passes up);
+  ``node_option_sum`` (``[nodes, K]``, ``K = 0`` unless ``VOPPConfig.belief_leaf``), per
+  commitment option the node's belief-level estimates of its value times the arrivals they
+  rest on (:mod:`~torchrl_voila.planners.vopp.belief_leaf`).
 * Per edge: ``edge_visits`` = ``N(b, a)`` (terminal outcomes included), ``edge_reward_sum``,
   ``edge_child_value_sum`` = ``sum_o N(b, a, o) V(b, a, o)``, ``edge_preference`` =
   ``Psi(b, a)`` (eq. 4), ``edge_num_children``.
@@ -70,6 +73,7 @@ _NODE_FIELDS = (
     "node_parent_edge", "node_depth", "node_root", "node_visits", "node_value",
     "node_default_preference", "node_value_ready", "node_leaf_value_sum", "node_leaf_count",
     "node_contribution", "node_edge_start", "node_num_edges", "node_observation", "node_bound_sum",
+    "node_option_sum",
 )
 _EDGE_FIELDS = (
     "edge_node", "edge_action", "edge_visits", "edge_reward_sum", "edge_child_value_sum",
@@ -107,6 +111,7 @@ class VOPPTree:
     node_num_edges: torch.Tensor
     node_observation: torch.Tensor
     node_bound_sum: torch.Tensor
+    node_option_sum: torch.Tensor
     edge_node: torch.Tensor
     edge_action: torch.Tensor
     edge_visits: torch.Tensor
@@ -205,13 +210,15 @@ def empty_tree(
     dtype: torch.dtype = torch.float64,
     observation_shape: tuple[int, ...] | None = None,
     observation_dtype: torch.dtype = torch.float32,
+    num_leaf_options: int = 0,
 ) -> VOPPTree:
     """A tree holding only ``num_roots`` fresh roots.
 
     A fresh node has no edge, ``V = 0`` and ``Psi = (1/eta) log(1/|A|)`` for every action, so
     that its policy is uniform and ``V = (1/eta) logsumexp(eta Psi)`` holds (eq. 3).
     ``observation_shape`` switches on progressive widening (continuous observations): each
-    node stores its observation and ``observation_base`` is ignored.
+    node stores its observation and ``observation_base`` is ignored. ``num_leaf_options``
+    sizes ``node_option_sum`` (VOPP's ``belief_leaf``; 0: off).
     """
     widening = observation_shape is not None
     if widening:
@@ -249,6 +256,7 @@ def empty_tree(
         node_num_edges=torch.zeros(node_cap, **long),
         node_observation=torch.zeros(node_cap, *observation_shape, dtype=observation_dtype, device=device),
         node_bound_sum=torch.zeros(node_cap, **real),
+        node_option_sum=torch.zeros(node_cap, num_leaf_options, **real),
         edge_node=torch.zeros(edge_cap, **long),
         edge_action=torch.zeros(edge_cap, **long),
         edge_visits=torch.zeros(edge_cap, **real),
