@@ -45,7 +45,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         ("sampler_fourier_scale", float), ("generator_hidden_dim", int), ("learning_rate", float),
                         ("lr_schedule", str), ("lr_final_fraction", float),
                         ("hidden_dim", int), ("num_layers", int), ("num_ode_steps", int),
-                        ("distill_noise_draws", int), ("checkpoint_every", int), ("log_every", int),
+                        ("distill_noise_draws", int), ("distill_init", str), ("distill_patience", int),
+                        ("distill_check_every", int), ("distill_check_rows", int), ("distill_min_improvement", float),
+                        ("checkpoint_every", int), ("log_every", int),
                         ("seed", int), ("autoencoder_batch_size", int), ("latent_dim", int),
                         ("autoencoder_channels", str), ("observation_model", str),
                         ("transition_model", str), ("transition_change_share", float)):

@@ -4,6 +4,10 @@ The teacher maps a noise ``omega`` deterministically to ``ode_sample(denoiser, c
 the student :class:`~torchrl_voila.modules.Generator` regresses on it from the same ``omega``,
 ``E ||f(cond, a, omega) - ode_sample(cond, a, omega)||^2`` (in the standardised units of the
 generator's ``sample_normalizer``, so every feature counts alike).
+
+:func:`warm_start_from_teacher` starts the student as its teacher's one-step ODE sampler
+instead of from random weights (the two networks have the same trunk), so distillation
+refines a sampler that is already close rather than learning one from nothing.
 """
 from __future__ import annotations
 
@@ -16,10 +20,11 @@ from tqdm.auto import tqdm
 
 from torchrl_voila.envs.validation import POMDPInputError
 from torchrl_voila.modules.diffusion import NoiseSchedule, ode_sample
+from torchrl_voila.modules.features import sinusoidal_embedding
 from torchrl_voila.modules.networks import Denoiser, Generator, _check_features, draw_normal
 from torchrl_voila.objectives._base import _VOiLALoss
 
-__all__ = ["DistillationLoss"]
+__all__ = ["DistillationLoss", "warm_start_from_teacher"]
 
 
 class DistillationLoss(_VOiLALoss):
@@ -156,3 +161,58 @@ class DistillationLoss(_VOiLALoss):
         error = normalizer.normalize(student) - normalizer.normalize(teacher.detach())
         loss = self._reduce_loss(error.pow(2).mean(-1), tensordict)
         return TensorDict({self.loss_key: loss}, batch_size=[])
+
+
+@torch.no_grad()
+def warm_start_from_teacher(generator: Generator, denoiser: Denoiser, *,
+                            schedule: NoiseSchedule | None = None) -> Generator:
+    """Set ``generator``'s weights so that it computes ``denoiser``'s one-step ODE sampler.
+
+    The first DDIM step from pure noise (``t = 1``, ``x_1 = omega``) predicts
+    ``x0_hat = alpha_1 omega - sigma_1 v_hat(omega, 1, cond, a)``; with the cosine schedule
+    ``alpha_1 = 0`` (to float precision) and ``sigma_1 = 1``, so ``x0_hat = -v_hat(omega, 1, ...)``.
+    Both networks are a :class:`~torchrl_voila.modules.trunk.ConditionalMLP` with the same
+    layers except the teacher's time input, so the student takes the teacher's weights, the
+    constant ``W_t emb(1)`` folded into its per-action bias (the action embedding), and its
+    output layer scaled by ``-sigma_1``; the normalisers and the condition's Fourier
+    frequencies are copied too. Afterwards ``generator(cond, a, omega)`` equals
+    ``ode_sample(denoiser, cond, a, omega, num_steps=1)``: for a deterministic transition that
+    is already the teacher's estimate of ``E[s' | s, a]``.
+
+    Raises:
+        ValueError: the two networks' layers differ in shape (e.g. a ``generator_hidden_dim``
+            other than the teacher's width), naming the first that differs.
+
+    Examples:
+        >>> teacher, student = Denoiser(2, 3, 4, hidden_dim=16), Generator(2, 3, 4, hidden_dim=16)
+        >>> cond, action, omega = torch.randn(5, 3), torch.randint(4, (5,)), torch.randn(5, 2)
+        >>> _ = warm_start_from_teacher(student, teacher)
+        >>> one_step = ode_sample(teacher, cond, action, omega, num_steps=1)
+        >>> torch.allclose(student(cond, action, omega), one_step, atol=1e-5)
+        True
+    """
+    schedule = NoiseSchedule() if schedule is None else schedule
+    student, teacher = generator.net, denoiser.net
+    weights = {k: v for k, v in teacher.state_dict().items() if not k.startswith("time_projection.")}
+    shapes = [{k: tuple(v.shape) for k, v in state.items()} for state in (student.state_dict(), weights)]
+    frequencies = [getattr(net, "cond_frequencies", None) for net in (generator, denoiser)]
+    shapes += [[None if f is None else tuple(f.shape) for f in frequencies]]
+    if shapes[0] != shapes[1] or shapes[2][0] != shapes[2][1]:
+        differ = sorted(k for k in shapes[0].keys() | shapes[1].keys() if shapes[0].get(k) != shapes[1].get(k))
+        differ += ["cond_frequencies"] if shapes[2][0] != shapes[2][1] else []
+        raise ValueError(
+            f"warm_start_from_teacher: the student's and the teacher's {', '.join(differ)} differ in shape; a warm "
+            "start needs the teacher's layers (the same hidden_dim, num_layers and condition features: "
+            "generator_hidden_dim None), or start from scratch (TrainingConfig(distill_init='scratch'))"
+        )
+    student.load_state_dict(weights)
+    if frequencies[0] is not None:
+        frequencies[0].copy_(frequencies[1])
+    like = teacher.action_embedding.weight
+    if teacher.time_projection is not None:  # W_t emb(1) is the same for every input: a per-action bias
+        one = torch.ones((), dtype=like.dtype, device=like.device)
+        student.action_embedding.weight.add_(teacher.time_projection(sinusoidal_embedding(one, teacher.time_embedding_dim)))
+    sigma = float(schedule.sigma(torch.ones((), dtype=like.dtype)))
+    student.body[-1].weight.mul_(-sigma)
+    student.body[-1].bias.mul_(-sigma)
+    return generator.copy_normalization(denoiser)

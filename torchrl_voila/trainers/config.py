@@ -50,6 +50,11 @@ ARCHITECTURE_FIELDS = (
 )
 _OPTIMISATION = ("seed", "hidden_dim", "num_layers", "learning_rate", "lr_schedule", "lr_final_fraction", "grad_clip")
 _SAMPLER = ("batch_size", "transition_residual", "sampler_fourier_features", "sampler_fourier_scale")
+#: Distillation's options and their "off" values (the behaviour of runs before they existed):
+#: recorded in its provenance only when set, so those runs' checkpoints keep their hashes.
+DISTILL_OPTION_DEFAULTS = {"distill_init": "scratch", "distill_patience": 0}
+#: The early-stopping fields, recorded with ``distill_patience`` when it is on.
+DISTILL_CHECK_FIELDS = ("distill_check_every", "distill_check_rows", "distill_min_improvement")
 #: The config fields a stage's result depends on: a stage checkpoint records them (its
 #: provenance), and reusing it under other values is an error (or a retrain with ``force``).
 #: Step counts are not among them (a larger count continues a stage), nor are ``device``,
@@ -161,6 +166,20 @@ class TrainingConfig:
     transition_residual: bool = True
     #: teacher ODE samples precomputed per transition for distillation (0: run the ODE every step)
     distill_noise_draws: int = 4
+    #: how the distilled generators start: ``"teacher"``, as their diffusion teacher's one-step
+    #: ODE sampler (the same trunk; objectives.warm_start_from_teacher; needs
+    #: ``generator_hidden_dim`` None), or ``"scratch"``, from random weights
+    distill_init: str = "scratch"
+    #: early stopping of distillation (0: off). Every ``distill_check_every`` steps the students'
+    #: disagreement with their teachers is measured on ``distill_check_rows`` data rows, each
+    #: with a noise draw of its own that training never uses (the mean squared error in the
+    #: teacher's standardised units, summed over the generators); the stage ends once
+    #: ``distill_patience`` checks in a row have not lowered the best one by a relative
+    #: ``distill_min_improvement``
+    distill_patience: int = 0
+    distill_check_every: int = 1000
+    distill_check_rows: int = 4096
+    distill_min_improvement: float = 0.02
     checkpoint_every: int = 500
     log_every: int = 50
     seed: int = 0
@@ -232,6 +251,19 @@ class TrainingConfig:
             raise ValueError(f"lr_schedule must be 'cosine' or 'constant', got {self.lr_schedule!r}")
         if not 0.0 <= self.lr_final_fraction <= 1.0:
             raise ValueError(f"lr_final_fraction must be in [0, 1], got {self.lr_final_fraction}")
+        if self.distill_init not in ("teacher", "scratch"):
+            raise ValueError(f"distill_init must be 'teacher' or 'scratch', got {self.distill_init!r}")
+        if self.distill_init == "teacher" and self.generator_hidden_dim not in (None, self.hidden_dim):
+            raise ValueError(f"distill_init='teacher' copies the teacher's layers, so generator_hidden_dim must be None "
+                             f"or hidden_dim ({self.hidden_dim}), got {self.generator_hidden_dim}; or use "
+                             "distill_init='scratch'")
+        if int(self.distill_patience) < 0:
+            raise ValueError(f"distill_patience must be >= 0 (0: no early stopping), got {self.distill_patience}")
+        for field in ("distill_check_every", "distill_check_rows"):
+            if int(getattr(self, field)) < 1:
+                raise ValueError(f"{field} must be >= 1, got {getattr(self, field)}")
+        if not self.distill_min_improvement >= 0:
+            raise ValueError(f"distill_min_improvement must be >= 0, got {self.distill_min_improvement}")
         return self
 
 
@@ -249,6 +281,11 @@ def stage_config(config: TrainingConfig, stage: str) -> tuple[dict, str]:
     if stage in STAGES and config.observation_model == "categorical":
         # recorded only when it is not the model every earlier run trained (their checkpoints stay valid)
         fields["observation_model"] = "categorical"
+    if stage == "distill":  # likewise: distillation's options, each only when it is not off
+        fields.update({name: getattr(config, name) for name, off in DISTILL_OPTION_DEFAULTS.items()
+                       if getattr(config, name) != off})
+        if config.distill_patience:
+            fields.update({name: getattr(config, name) for name in DISTILL_CHECK_FIELDS})
     if stage == "likelihood":  # likewise: the likelihood's options, each only when it is not off
         if config.likelihood_local_negatives:
             fields.update({name: getattr(config, name) for name in LOCAL_NEGATIVE_FIELDS})

@@ -37,7 +37,8 @@ from torchrl_voila.trainers.checkpoint import (
 from torchrl_voila.trainers.config import IMAGE_STAGE, STAGE_NETWORKS, STAGES, TRANSITION_STAGE, TrainingConfig
 from torchrl_voila.trainers.learning_set import CHUNK_ROWS, LearningSet
 
-__all__ = ["TrainingDivergedError", "train_stage", "fit_stage_normalization", "restore_networks", "likelihood_spread"]
+__all__ = ["TrainingDivergedError", "train_stage", "fit_stage_normalization", "restore_networks", "likelihood_spread",
+           "stage_complete"]
 
 
 class TrainingDivergedError(RuntimeError):
@@ -198,6 +199,19 @@ def train_stage(
     sample_rng = _generator(_stage_seed(config, stage, 1), "cpu")
     loss_rng = _generator(_stage_seed(config, stage, 2), device)
     losses = _stage_losses(stage, nets, teachers, config, loss_rng, state_codec)
+    cpu_start = time.process_time()
+    if stage == "distill" and checkpoint is None and config.distill_init == "teacher":
+        from torchrl_voila.objectives.distillation import warm_start_from_teacher
+
+        for loss in losses.values():  # the student starts as its teacher's one-step sampler
+            warm_start_from_teacher(loss.generator, loss.denoiser, schedule=loss.schedule)
+    agreement = plateau = None
+    if stage == "distill" and config.distill_patience:  # on the stage's own rows, before the teacher set
+        from torchrl_voila.trainers.agreement import Plateau, TeacherAgreement
+
+        agreement = TeacherAgreement(data, losses, config.distill_check_rows,
+                                     _generator(_stage_seed(config, stage, 4), device))
+        plateau = Plateau(config.distill_patience, config.distill_min_improvement)
     precompute_start = time.perf_counter()
     if stage == "distill" and config.distill_noise_draws > 0:
         data = _distillation_set(data, losses, config, progress)
@@ -232,7 +246,10 @@ def train_stage(
         restore_rng_state(checkpoint["rng"], generators)
         step, wall_time, metrics = checkpoint["step"], checkpoint["wall_time_s"], checkpoint["metrics"]
         history = list(checkpoint.get("history", []))
+        if plateau is not None and checkpoint.get("plateau") is not None:
+            plateau.load_state_dict(checkpoint["plateau"])
     saved_step = step
+    stopped_early = False
 
     def save(at_step: int, elapsed: float) -> None:
         nonlocal saved_step
@@ -255,6 +272,8 @@ def train_stage(
             "metrics": metrics,
             "history": history,
             "provenance": provenance or {},
+            "plateau": None if plateau is None else plateau.state_dict(),
+            "stopped_early": stopped_early,  # a converged stage is complete at fewer steps (stage_complete)
         }
         if stage == "distill":
             state["teacher_step"] = teachers["step"]
@@ -294,10 +313,22 @@ def train_stage(
                     for key, value in metrics.items():
                         logger.log_scalar(f"{stage}/{key}", value, step=step)
                 bar.set_postfix({k: f"{v:.4g}" for k, v in metrics.items() if k.startswith("loss")})
-            if step % config.checkpoint_every == 0 or step == total_steps:
+            if agreement is not None and step % config.distill_check_every == 0 and step < total_steps:
+                for net in trained.values():
+                    net.eval()
+                disagreement = agreement()
+                for net in trained.values():
+                    net.train()
+                stopped_early = plateau.update(disagreement)
+                history.append([step, {"heldout_disagreement": disagreement}])
+                for logger in loggers:
+                    logger.log_scalar(f"{stage}/heldout_disagreement", disagreement, step=step)
+            if step % config.checkpoint_every == 0 or step == total_steps or stopped_early:
                 save(step, wall_time + time.perf_counter() - session_start)
             if on_step is not None:
                 on_step(stage, step, metrics)
+            if stopped_early:
+                break
     finally:
         bar.close()
     session_time = time.perf_counter() - session_start
@@ -319,8 +350,17 @@ def train_stage(
         "steps_per_s": round(session_steps / session_time, 2) if session_steps and session_time > 0 else None,
         "batch_size": batch_size,
         "teacher_precompute_s": round(precompute_time, 3) if stage == "distill" else None,
+        # this session's CPU time (all of the process's threads), beside its wall time
+        "cpu_time_s": round(time.process_time() - cpu_start, 3),
+        "stopped_early_at": step if stopped_early else None,
         "metrics": metrics,
     }
+
+
+def stage_complete(checkpoint: dict | None) -> bool:
+    """Whether a stage checkpoint is a finished stage: all its steps, or stopped early (converged)."""
+    return checkpoint is not None and (checkpoint["step"] >= checkpoint["total_steps"]
+                                       or bool(checkpoint.get("stopped_early", False)))
 
 
 def learning_rate_at(config: TrainingConfig, step: int, total_steps: int) -> float:

@@ -80,7 +80,13 @@ from torchrl_voila.trainers.config import (
 )
 from torchrl_voila.trainers.curves import plot_training_curves
 from torchrl_voila.trainers.learning_set import CHUNK_ROWS, transition_tuples
-from torchrl_voila.trainers.stages import TrainingDivergedError, fit_stage_normalization, restore_networks, train_stage
+from torchrl_voila.trainers.stages import (
+    TrainingDivergedError,
+    fit_stage_normalization,
+    restore_networks,
+    stage_complete,
+    train_stage,
+)
 
 __all__ = ["STAGES", "STAGE_NETWORKS", "ProvenanceError", "TrainingConfig", "TrainingDivergedError", "build_networks",
            "train_voila"]
@@ -351,7 +357,9 @@ def _run_stages(data_dir, run, manifest, task_model, stage, config, resume, prog
                 if verbose:
                     print(f"stage {name}: retrained (--force): {'; '.join(differences)}")
                 checkpoint, retrain = None, True
-        done = checkpoint is not None and checkpoint["step"] >= config.steps(name)
+        # a stage stopped early (converged) is done; a larger step count continues the others
+        done = checkpoint is not None and (checkpoint["step"] >= config.steps(name)
+                                           or bool(checkpoint.get("stopped_early", False)))
         if not retrain or done:
             if checkpoint is not None:
                 restore_networks(nets, checkpoint, name)
@@ -472,7 +480,7 @@ def _finish(run, summary, summary_path, record, stages, nets, encoder, network_k
     histories = {name: ckpt.get("history", []) for name, ckpt in finals.items() if ckpt is not None}
     if any(histories.values()):
         summary["training_curves"] = str(plot_training_curves(histories, run.dir / "training_curves.png"))
-    if all(ckpt is not None and ckpt["step"] >= ckpt["total_steps"] for ckpt in finals.values()):
+    if all(stage_complete(ckpt) for ckpt in finals.values()):
         for name in stages:
             restore_networks(nets, finals[name], name)
         # f_T: the distilled generator, or the categorical head saved in its place (its class tells them apart)
