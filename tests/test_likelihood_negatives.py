@@ -81,9 +81,10 @@ def _train(loss, model, steps, gen, batch=32):
         optimizer.step()
 
 
-def _true_above_displaced(model, gen, offset=0.15, n=400):
-    """How often ``l(s, o) > l(s + offset along a random axis, o)`` for fresh draws."""
-    state, observation = _room(n, gen)
+def _true_above_displaced(model, gen, offset=0.15, n=400, draw=None):
+    """How often ``l(s, o) > l(s + offset along a random one of the first 3 axes, o)`` for fresh
+    draws of ``draw(n, gen) -> (state, observation)`` (default :func:`_room`)."""
+    state, observation = (draw or _room)(n, gen)
     displaced = state.clone()
     axis = torch.randint(3, (n,), generator=gen)
     displaced[torch.arange(n), axis] += offset * torch.sign(torch.rand(n, generator=gen) - 0.5)

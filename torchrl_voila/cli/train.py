@@ -41,6 +41,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         ("likelihood_local_negatives", int), ("likelihood_local_shift", float),
                         ("likelihood_local_turn", float), ("likelihood_form", str),
                         ("likelihood_nll_weight", float), ("likelihood_fourier_keys", str),
+                        ("likelihood_contrastive_weight", float), ("likelihood_state_keys", str),
+                        ("likelihood_hidden_dim", int),
                         ("sampler_fourier_features", int),
                         ("sampler_fourier_scale", float), ("generator_hidden_dim", int), ("learning_rate", float),
                         ("lr_schedule", str), ("lr_final_fraction", float),
@@ -53,7 +55,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         ("transition_model", str), ("transition_change_share", float)):
         default = getattr(defaults, field)
         shown = ",".join(map(str, default)) if isinstance(default, tuple) else default  # channels: "32,64,128"
+        if field == "likelihood_state_keys":
+            shown = "the problem's declaration (all leaves unless it declares some); 'all': every leaf"
         parser.add_argument("--" + field.replace("_", "-"), type=kind, default=None, help=f"default {shown}")
+    parser.add_argument("--no-problem-defaults", dest="problem_defaults", action="store_const", const=False,
+                        default=None, help="train with the package's defaults even where the problem declares its "
+                                           "own (POMDPModel.training_defaults)")
     parser.add_argument("--device", default=None, help="cpu (default) or cuda")
     parser.add_argument("--threads", type=int, default=None,
                         help="torch CPU threads (default: torch's; 1 is fastest on a busy shared CPU)")

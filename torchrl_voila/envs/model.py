@@ -94,6 +94,14 @@ class POMDPModel(PicklableGenerators, abc.ABC):
     #: ``"derived"``: a function of the other leaves (a distance field), recomputed by
     #: :meth:`derive_state` and never learned. Read by :func:`~torchrl_voila.data.state_codecs`.
     state_leaf_roles: dict = {}
+    #: The state leaves the observation depends on (a camera sees a robot's pose and the walls,
+    #: not its velocities): a learned likelihood reads only these (``TrainingConfig.likelihood_state_keys``).
+    #: Empty: every leaf.
+    likelihood_state_keys: tuple = ()
+    #: ``TrainingConfig`` values this problem's learned model trains with where the caller leaves
+    #: a field at its default (``trainers.config.with_problem_defaults``; ``voila train
+    #: --no-problem-defaults``: the package's defaults). Empty: the package's defaults.
+    training_defaults: dict = {}
     #: Integer state leaves that are bit masks (key -> bits per word): learned models see bits.
     state_bitmasks: dict = {}
     #: The next state is a function of ``(state, action)`` (noise only in observations, if

@@ -34,6 +34,15 @@ class LikelihoodModel(_Wrappable):
     Fourier features are not used. ``form="gaussian_shared"`` learns one log-scale per feature,
     shared by every state (a homoscedastic sensor), instead of ``rho(s', a)``.
 
+    ``state_features`` (indices into ``s'``; default ``None``: every feature) is the part of the
+    state the network reads, for problems whose observation depends on only some of it (a
+    camera sees a robot's pose and the walls, not its velocities or joints): the other features
+    cannot change ``l``, and their noise does not enter the first layer or the Fourier features.
+    ``state_classes`` (rows ``(index, low, classes)``, with ``state_features``) adds integer
+    features read one-hot, ``low`` the first class: a configuration id that the data hold only
+    some values of then gives an unseen value an input of zeros, not a standardised number
+    beyond the data's range that the first layer extrapolates.
+
     Examples:
         >>> lik = LikelihoodModel(state_dim=3, num_actions=2, obs_dim=4, hidden_dim=16)
         >>> s, a, o = torch.randn(5, 3), torch.randint(2, (5,)), torch.randn(6, 4)
@@ -42,6 +51,14 @@ class LikelihoodModel(_Wrappable):
         >>> gauss = LikelihoodModel(state_dim=3, num_actions=2, obs_dim=4, hidden_dim=16, form="gaussian")
         >>> torch.allclose(gauss.pairwise_logits(s, a, o)[torch.arange(5), torch.arange(5)], gauss(s, a, o[:5]))
         True
+        >>> pose_only = LikelihoodModel(state_dim=3, num_actions=2, obs_dim=4, hidden_dim=16, state_features=[0, 2])
+        >>> moved = s.clone(); moved[:, 1] += 10.0  # feature 1 is not read
+        >>> torch.equal(pose_only(s, a, o[:5]), pose_only(moved, a, o[:5]))
+        True
+        >>> with_id = LikelihoodModel(state_dim=3, num_actions=2, obs_dim=4, hidden_dim=16, state_features=[0],
+        ...                           state_classes=[(2, 1, 5)])  # feature 2: an id in 1..5, read one-hot
+        >>> with_id._state_classes_onehot(torch.tensor([[0.0, 0.0, 3.0]])).tolist()
+        [[0.0, 0.0, 1.0, 0.0, 0.0]]
     """
 
     default_in_keys = ("next_state", "action", "observation")
@@ -61,6 +78,8 @@ class LikelihoodModel(_Wrappable):
         fourier_scale: float = 5.0,
         fourier_seed: int = 0,
         form: str = "joint",
+        state_features=None,
+        state_classes=None,
     ) -> None:
         super().__init__()
         if obs_dim < 1:
@@ -72,12 +91,13 @@ class LikelihoodModel(_Wrappable):
             raise ValueError(f"LikelihoodModel: fourier_features must be >= 0, got {fourier_features}")
         self.state_dim, self.num_actions, self.obs_dim = int(state_dim), int(num_actions), int(obs_dim)
         self.fourier_features = int(fourier_features)
+        read_dim, onehot_dim = self._select_state_features(state_features, state_classes)
         extra = 2 * self.fourier_features
         gaussian = form != "joint"
         outputs = {"joint": 1, "gaussian": 2 * obs_dim, "gaussian_shared": obs_dim}[form]
         self.net = ConditionalMLP(
             0 if gaussian else obs_dim + extra, outputs, num_actions=num_actions,
-            cond_dim=state_dim + extra if state_dim else 0, hidden_dim=hidden_dim, num_layers=num_layers,
+            cond_dim=read_dim + extra + onehot_dim if read_dim + onehot_dim else 0, hidden_dim=hidden_dim, num_layers=num_layers,
         )
         if form == "gaussian_shared":
             self.log_scale = nn.Parameter(torch.zeros(obs_dim))
@@ -87,12 +107,43 @@ class LikelihoodModel(_Wrappable):
         if self.fourier_features:
             gen = torch.Generator().manual_seed(int(fourier_seed))
             self.register_buffer("state_frequencies",
-                                 fourier_frequencies(self.state_dim, self.fourier_features, fourier_scale, gen))
+                                 fourier_frequencies(read_dim, self.fourier_features, fourier_scale, gen))
             self.register_buffer("observation_frequencies",
                                  fourier_frequencies(self.obs_dim, self.fourier_features, fourier_scale, gen))
         self.net.check_input_values = False
         self.state_normalizer = FeatureNormalizer(state_dim)
         self.observation_normalizer = FeatureNormalizer(obs_dim)
+
+    def _select_state_features(self, state_features, state_classes) -> tuple[int, int]:
+        """Keep ``state_features`` (indices into ``s'``; ``None``: all of them) as the buffer
+        ``state_index`` and ``state_classes`` (``(index, low, classes)`` rows) as the buffer
+        ``class_features``; return how many numeric features and one-hot entries the network reads."""
+        self.register_buffer("state_index", None)  # None: not in the state_dict (older models load as before)
+        self.register_buffer("class_features", None)
+        classes = [tuple(int(v) for v in row) for row in (state_classes or ())]
+        if state_features is None:
+            if classes:
+                raise ValueError("LikelihoodModel: state_classes needs state_features (the numeric features read)")
+            return self.state_dim, 0
+        index = torch.as_tensor(list(state_features), dtype=torch.long).reshape(-1)
+        every = index.tolist() + [row[0] for row in classes]
+        if not every or min(every) < 0 or max(every) >= self.state_dim or len(set(every)) != len(every) or any(
+                len(row) != 3 or row[2] < 1 for row in classes):
+            raise ValueError(f"LikelihoodModel: state_features and the state_classes' indices must be distinct indices "
+                             f"in [0, {self.state_dim}), at least one, each class row (index, low, classes >= 1); got "
+                             f"{index.tolist()} and {classes}")
+        self.state_index = index
+        if classes:
+            self.class_features = torch.tensor(classes, dtype=torch.long)
+        return int(index.numel()), sum(row[2] for row in classes)
+
+    def _state_classes_onehot(self, next_state: torch.Tensor) -> torch.Tensor:
+        """The one-hot ``[..., sum(classes)]`` of the ``state_classes`` features (all zeros out of range)."""
+        blocks = []
+        for index, low, count in self.class_features.tolist():  # a loop over leaves, not over states
+            value = next_state[..., index : index + 1].round() - low
+            blocks.append((value == torch.arange(count, device=value.device, dtype=value.dtype)).to(next_state.dtype))
+        return torch.cat(blocks, -1)
 
     def restrict_state_fourier(self, features: torch.Tensor) -> "LikelihoodModel":
         """Keep the state's Fourier features to the state features where ``features`` (bool
@@ -104,6 +155,8 @@ class LikelihoodModel(_Wrappable):
         features = torch.as_tensor(features, dtype=torch.bool).reshape(-1)
         if features.numel() != self.state_dim:
             raise ValueError(f"{self.name}.restrict_state_fourier: needs {self.state_dim} flags, got {features.numel()}")
+        if self.state_index is not None:  # the frequencies are over the features it reads
+            features = features[self.state_index.cpu()]
         self.state_frequencies[~features.to(self.state_frequencies.device)] = 0.0
         return self
 
@@ -121,7 +174,12 @@ class LikelihoodModel(_Wrappable):
         """First-layer contribution of ``s'`` ``[..., state_dim]`` (unchecked; 0 without a state)."""
         if not self.state_dim:
             return 0.0
-        state = self._features(self.state_normalizer.normalize(next_state), "state_frequencies")
+        state = self.state_normalizer.normalize(next_state)
+        if self.state_index is not None:
+            state = state.index_select(-1, self.state_index)
+        state = self._features(state, "state_frequencies")
+        if self.class_features is not None:
+            state = torch.cat([state, self._state_classes_onehot(next_state)], -1)
         return self.net.cond_projection(state)
 
     def observation_projection(self, observation) -> torch.Tensor:

@@ -55,6 +55,10 @@ class ContrastiveLikelihoodLoss(_VOiLALoss):
             tuples (default 0): maximum likelihood, for a likelihood whose ``l`` is a normalised
             log-density (``LikelihoodModel(form="gaussian")``); an unnormalised ``l`` would grow
             without bound under it.
+        contrastive_weight: weight of the in-batch InfoNCE terms (default 1). 0 with
+            ``nll_weight > 0`` is maximum likelihood alone: a regression of ``o`` on ``(s', a)``
+            for the gaussian forms, which then skips the ``N x N`` score matrix (the in-batch
+            accuracy is not reported).
         generator: the random stream of ``local_negatives`` (default: torch's global one).
 
     Reads ``next_state`` ``[*B, S]``, ``action`` ``[*B]``, ``observation`` ``[*B, O]``
@@ -99,17 +103,21 @@ class ContrastiveLikelihoodLoss(_VOiLALoss):
 
     def __init__(self, likelihood: LikelihoodModel, *, direction: str = "both", reduction: str = "mean",
                  local_negatives: Callable | None = None, local_weight: float = 1.0, nll_weight: float = 0.0,
-                 generator: torch.Generator | None = None) -> None:
+                 contrastive_weight: float = 1.0, generator: torch.Generator | None = None) -> None:
         super().__init__(reduction=reduction)
         if direction not in _DIRECTIONS:
             raise ValueError(f"ContrastiveLikelihoodLoss: direction must be one of {_DIRECTIONS}, got {direction!r}")
-        if not local_weight >= 0 or not nll_weight >= 0:
-            raise ValueError(f"ContrastiveLikelihoodLoss: local_weight and nll_weight must be >= 0, got {local_weight}, "
-                             f"{nll_weight}")
+        if not local_weight >= 0 or not nll_weight >= 0 or not contrastive_weight >= 0:
+            raise ValueError(f"ContrastiveLikelihoodLoss: local_weight, nll_weight and contrastive_weight must be >= 0, "
+                             f"got {local_weight}, {nll_weight}, {contrastive_weight}")
+        if not contrastive_weight and not nll_weight and local_negatives is None:
+            raise ValueError("ContrastiveLikelihoodLoss: contrastive_weight=0 needs nll_weight > 0 or local_negatives "
+                             "(nothing would be trained)")
         if nll_weight and getattr(likelihood, "form", "joint") == "joint":
             raise ValueError("ContrastiveLikelihoodLoss: nll_weight needs a normalised likelihood "
                              "(LikelihoodModel(form='gaussian')); a joint MLP's l is unbounded above")
         self.nll_weight = float(nll_weight)
+        self.contrastive_weight = float(contrastive_weight)
         self.likelihood = likelihood
         self.direction = direction
         self.local_negatives = local_negatives
@@ -136,6 +144,22 @@ class ContrastiveLikelihoodLoss(_VOiLALoss):
                 f"ContrastiveLikelihoodLoss: needs at least 2 tuples per batch (the others are the negatives), "
                 f"got {action.shape[0]}"
             )
+        if self.contrastive_weight:
+            per_tuple, matching, out = self._contrastive_terms(next_state, action, observation)
+        else:  # maximum likelihood alone: only the matching tuples are scored
+            matching = self.likelihood(next_state, action, observation)
+            per_tuple, out = torch.zeros_like(matching), {"likelihood_nll": -matching.mean().detach()}
+        if self.nll_weight:
+            per_tuple = per_tuple - self.nll_weight * matching
+        if self.local_negatives is not None:
+            local = self._local_term(next_state, action, observation)
+            per_tuple = per_tuple + self.local_weight * local[0]
+            out["likelihood_local_accuracy"] = local[1]
+        out[self.loss_key] = self._reduce_loss(per_tuple)
+        return TensorDict(out, batch_size=[])
+
+    def _contrastive_terms(self, next_state, action, observation) -> tuple[torch.Tensor, torch.Tensor, dict]:
+        """Per tuple: the weighted InfoNCE terms; the matching tuples' logits; the accuracy metric."""
         logits = self.likelihood.pairwise_logits(next_state, action, observation)  # [N, N]
         labels = torch.arange(logits.shape[0], device=logits.device)
         terms, hits = [], []
@@ -145,16 +169,8 @@ class ContrastiveLikelihoodLoss(_VOiLALoss):
         if self.direction in ("both", "states"):
             terms.append(F.cross_entropy(logits.t(), labels, reduction="none"))
             hits.append(logits.argmax(0) == labels)
-        per_tuple = torch.stack(terms).mean(0)
-        if self.nll_weight:
-            per_tuple = per_tuple - self.nll_weight * logits.diagonal()
-        out = {"likelihood_accuracy": torch.stack(hits).float().mean().detach()}
-        if self.local_negatives is not None:
-            local = self._local_term(next_state, action, observation)
-            per_tuple = per_tuple + self.local_weight * local[0]
-            out["likelihood_local_accuracy"] = local[1]
-        out[self.loss_key] = self._reduce_loss(per_tuple)
-        return TensorDict(out, batch_size=[])
+        per_tuple = self.contrastive_weight * torch.stack(terms).mean(0)
+        return per_tuple, logits.diagonal(), {"likelihood_accuracy": torch.stack(hits).float().mean().detach()}
 
     def _local_term(self, next_state, action, observation) -> tuple[torch.Tensor, torch.Tensor]:
         """Per tuple: the cross-entropy of ``s'`` among itself and its displaced copies, and the hit rate."""

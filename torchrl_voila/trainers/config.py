@@ -72,7 +72,9 @@ STAGE_FIELDS = {
 #: The likelihood's local-negative fields, recorded in its provenance only when they are used.
 LOCAL_NEGATIVE_FIELDS = ("likelihood_local_negatives", "likelihood_local_shift", "likelihood_local_turn")
 #: The likelihood's other options and their "off" values: recorded in its provenance only when set.
-LIKELIHOOD_OPTION_DEFAULTS = {"likelihood_form": "joint", "likelihood_fourier_keys": (), "likelihood_nll_weight": 0.0}
+LIKELIHOOD_OPTION_DEFAULTS = {"likelihood_form": "joint", "likelihood_fourier_keys": (), "likelihood_nll_weight": 0.0,
+                              "likelihood_state_keys": (), "likelihood_contrastive_weight": 1.0,
+                              "likelihood_hidden_dim": None}
 
 
 @dataclasses.dataclass
@@ -140,6 +142,15 @@ class TrainingConfig:
     likelihood_fourier_keys: tuple = ()
     #: weight of the matching tuples' negative log-likelihood beside InfoNCE (gaussian form only; 0: none)
     likelihood_nll_weight: float = 0.0
+    #: weight of the in-batch InfoNCE terms (0 with likelihood_nll_weight > 0: maximum likelihood alone)
+    likelihood_contrastive_weight: float = 1.0
+    #: apply the problem's ``training_defaults`` (POMDPModel) to the fields this config leaves at
+    #: their default values (False: the package's defaults for every problem)
+    problem_defaults: bool = True
+    #: state leaves the likelihood reads (a key names a leaf or its last part); None: the problem's
+    #: declaration (``POMDPModel.likelihood_state_keys``, every leaf unless it declares some);
+    #: ``()`` or ``"all"``: every leaf. Training records the keys it used.
+    likelihood_state_keys: tuple | None = None
     likelihood_local_shift: float = 0.5
     likelihood_local_turn: float = 0.35
     #: random Fourier features of the state that the denoisers and generators are conditioned
@@ -152,6 +163,8 @@ class TrainingConfig:
     #: ``num_ode_steps`` evaluations and can refine a sharp wall; a one-pass student needs
     #: capacity or steps to match it (docs/results.md, "Distillation and walls")
     generator_hidden_dim: int | None = None
+    #: width of the likelihood's MLP (None: hidden_dim)
+    likelihood_hidden_dim: int | None = None
     learning_rate: float = 1e-3
     #: ``"cosine"`` (decay to ``lr_final_fraction * learning_rate`` over each stage) or ``"constant"``
     lr_schedule: str = "cosine"
@@ -211,6 +224,10 @@ class TrainingConfig:
         if isinstance(keys, str):  # a command line's "position,orientation"
             keys = [part for part in keys.replace(" ", "").split(",") if part]
         self.likelihood_fourier_keys = tuple(str(key) for key in keys)
+        keys = self.likelihood_state_keys
+        if isinstance(keys, str):  # a command line's "position,orientation,wall_config" or "all"
+            keys = [] if keys.strip() == "all" else [part for part in keys.replace(" ", "").split(",") if part]
+        self.likelihood_state_keys = None if keys is None else tuple(str(key) for key in keys)
         self.autoencoder_channels = channels  # one form (a tuple of ints), so provenance compares alike
         for field in ("diffusion_steps", "distill_steps", "likelihood_steps", "autoencoder_steps", "transition_steps",
                       "distill_noise_draws", "sampler_fourier_features", "likelihood_fourier_features"):
@@ -227,6 +244,10 @@ class TrainingConfig:
         if not self.likelihood_nll_weight >= 0 or (self.likelihood_nll_weight and self.likelihood_form == "joint"):
             raise ValueError(f"likelihood_nll_weight must be >= 0, and 0 unless likelihood_form='gaussian'; got "
                              f"{self.likelihood_nll_weight} with {self.likelihood_form!r}")
+        if not self.likelihood_contrastive_weight >= 0 or not (
+                self.likelihood_contrastive_weight or self.likelihood_nll_weight or self.likelihood_local_negatives):
+            raise ValueError(f"likelihood_contrastive_weight must be >= 0, and > 0 unless likelihood_nll_weight or "
+                             f"likelihood_local_negatives is; got {self.likelihood_contrastive_weight}")
         if int(self.likelihood_local_negatives) < 0:
             raise ValueError(f"likelihood_local_negatives must be >= 0, got {self.likelihood_local_negatives}")
         if not (self.likelihood_local_shift >= 0 and self.likelihood_local_turn >= 0):
@@ -239,6 +260,8 @@ class TrainingConfig:
                 raise ValueError(f"{field} must be positive, got {getattr(self, field)}")
         if self.generator_hidden_dim is not None and int(self.generator_hidden_dim) < 1:
             raise ValueError(f"generator_hidden_dim must be >= 1 or None, got {self.generator_hidden_dim}")
+        if self.likelihood_hidden_dim is not None and int(self.likelihood_hidden_dim) < 1:
+            raise ValueError(f"likelihood_hidden_dim must be >= 1 or None, got {self.likelihood_hidden_dim}")
         if self.transition_model not in TRANSITION_MODELS:
             raise ValueError(f"transition_model must be one of {TRANSITION_MODELS}, got {self.transition_model!r}")
         if self.transition_input not in ("classes", "vector"):
@@ -267,6 +290,32 @@ class TrainingConfig:
         return self
 
 
+def with_problem_defaults(config: TrainingConfig, task_model) -> TrainingConfig:
+    """``config`` with the problem's ``training_defaults`` (``{field: value}``) for every field it
+    leaves at the :class:`TrainingConfig` default (a field set to another value keeps it), unless
+    ``config.problem_defaults`` is False.
+
+    Examples:
+        >>> class Task:
+        ...     training_defaults = {"likelihood_steps": 12000, "likelihood_form": "gaussian_shared"}
+        >>> out = with_problem_defaults(TrainingConfig(likelihood_steps=50), Task())
+        >>> out.likelihood_steps, out.likelihood_form
+        (50, 'gaussian_shared')
+        >>> with_problem_defaults(TrainingConfig(problem_defaults=False), Task()).likelihood_form
+        'joint'
+    """
+    declared = dict(getattr(task_model, "training_defaults", None) or {})
+    if not config.problem_defaults or not declared:
+        return config
+    names = {f.name for f in dataclasses.fields(TrainingConfig)}
+    unknown = sorted(set(declared) - names)
+    if unknown:
+        raise ValueError(f"{type(task_model).__name__}.training_defaults: {unknown} are not TrainingConfig fields")
+    defaults = TrainingConfig().validate()
+    unset = {name: value for name, value in declared.items() if getattr(config, name) == getattr(defaults, name)}
+    return dataclasses.replace(config, **unset).validate()
+
+
 def stage_config(config: TrainingConfig, stage: str) -> tuple[dict, str]:
     """``(fields, hash)``: the :data:`STAGE_FIELDS` of ``stage`` in ``config`` and their SHA-256.
 
@@ -291,7 +340,7 @@ def stage_config(config: TrainingConfig, stage: str) -> tuple[dict, str]:
             fields.update({name: getattr(config, name) for name in LOCAL_NEGATIVE_FIELDS})
         for name, off in LIKELIHOOD_OPTION_DEFAULTS.items():
             value = getattr(config, name)
-            if value != off:
+            if value is not None and value != off:  # None: not resolved yet (the problem's keys)
                 fields[name] = list(value) if isinstance(value, tuple) else value  # as JSON holds it
     return fields, hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()
 
@@ -387,8 +436,11 @@ def build_autoencoder(image_shape, config: TrainingConfig):
 
 def build_networks(state_dim: int, observation_dim: int, num_actions: int, config: TrainingConfig,
                    transition_dim: int | None = None, num_observation_keys: int | None = None,
-                   transition_classes=None, transition_input_classes=None) -> dict:
+                   transition_classes=None, transition_input_classes=None, likelihood_state_inputs=None) -> dict:
     """``{name: (network, constructor kwargs)}`` of the five VOiLA networks (untrained).
+
+    ``likelihood_state_inputs`` (``(state_features, state_classes)``; ``None``: every feature as
+    it is) is what the continuous likelihood reads (:class:`~torchrl_voila.modules.LikelihoodModel`).
 
     ``state_dim`` is the networks' state input, ``transition_dim`` the part of it the
     transition samples (the dynamic leaves; default: all of it). With ``num_observation_keys``
@@ -420,6 +472,16 @@ def build_networks(state_dim: int, observation_dim: int, num_actions: int, confi
     }
     if config.likelihood_form != "joint":  # older runs' saved kwargs stay as they were
         specs["likelihood"][1]["form"] = config.likelihood_form
+    if config.likelihood_hidden_dim is not None:
+        specs["likelihood"][1]["hidden_dim"] = int(config.likelihood_hidden_dim)
+    if likelihood_state_inputs is not None:
+        if num_observation_keys is not None:
+            raise ValueError("likelihood_state_keys: the categorical observation model reads the whole state; "
+                             "pass likelihood_state_keys='all' (or none) for it")
+        features, classes = likelihood_state_inputs
+        specs["likelihood"][1]["state_features"] = [int(i) for i in features]
+        if classes:
+            specs["likelihood"][1]["state_classes"] = [[int(v) for v in row] for row in classes]
     if num_observation_keys is not None:
         from torchrl_voila.modules.observation_classifier import ObservationClassifier
 

@@ -122,7 +122,7 @@ def _stage_losses(stage: str, nets: dict, teachers: dict, config: TrainingConfig
     out = {}
     for name, model in models.items():
         out[name] = ContrastiveLikelihoodLoss(model, local_negatives=local, nll_weight=config.likelihood_nll_weight,
-                                              generator=loss_rng)
+                                              contrastive_weight=config.likelihood_contrastive_weight, generator=loss_rng)
         out[name].set_keys(next_state="next_state", action="action", observation="observation")
     return out
 

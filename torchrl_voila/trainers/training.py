@@ -56,7 +56,7 @@ from typing import Any, Callable
 import torch
 from tensordict import TensorDict
 
-from torchrl_voila.data.codec import SpecCodec, state_codecs
+from torchrl_voila.data.codec import SpecCodec, _integer_range, state_codecs
 from torchrl_voila.data.collection import load_transitions, read_manifest
 from torchrl_voila.envs.learned import LearnedPOMDPModel, latent_observation_spec
 from torchrl_voila.envs.learned_discrete import LearnedDiscreteObservationModel
@@ -77,6 +77,7 @@ from torchrl_voila.trainers.config import (
     stage_config,
     stages_for,
     transition_model_for,
+    with_problem_defaults,
 )
 from torchrl_voila.trainers.curves import plot_training_curves
 from torchrl_voila.trainers.learning_set import CHUNK_ROWS, transition_tuples
@@ -285,10 +286,14 @@ def train_voila(
 def _train_locked(data_dir, run, manifest, stage, config, resume, progress, verbose, logger, force, on_step):
     loggers = _make_loggers(run.dir, logger)  # an unusable logger fails before any work
     task_model = make_model(manifest["problem"], **manifest["problem_kwargs"])
+    config = with_problem_defaults(config, task_model)  # what the problem declares, recorded as used
     # The run records the observation model "auto" chose for this task, not "auto".
     categorical = observation_keys_for(task_model, config) is not None
     config = dataclasses.replace(config, observation_model="categorical" if categorical else "continuous")
     config = dataclasses.replace(config, transition_model=transition_model_for(task_model, config))  # likewise
+    if config.likelihood_state_keys is None:  # likewise: the state leaves the problem declares its observation reads
+        declared = () if categorical else tuple(getattr(task_model, "likelihood_state_keys", ()))
+        config = dataclasses.replace(config, likelihood_state_keys=declared)
     record = {
         "data_dir": str(data_dir.resolve()),
         "problem": manifest["problem"],
@@ -435,10 +440,13 @@ def _run_stages(data_dir, run, manifest, task_model, stage, config, resume, prog
                            transition_classes=codecs.target.class_layout() if categorical_transition else None,
                            transition_input_classes=codecs.input.class_layout() if (
                                categorical_transition and config.transition_input == "classes"
-                               and codecs.input.is_discrete) else None)
+                               and codecs.input.is_discrete) else None,
+                           likelihood_state_inputs=_likelihood_state_inputs(state_codec, config.likelihood_state_keys)
+                           if config.likelihood_state_keys else None)
     nets.update({name: net for name, (net, _) in built.items()})
     if config.likelihood_fourier_keys and hasattr(nets["likelihood"], "restrict_state_fourier"):
-        nets["likelihood"].restrict_state_fourier(_leaf_features(state_codec, config.likelihood_fourier_keys))
+        nets["likelihood"].restrict_state_fourier(_leaf_features(state_codec, config.likelihood_fourier_keys,
+                                                                 "likelihood_fourier_keys"))
     network_kwargs.update({name: kwargs for name, (_, kwargs) in built.items()})
     if num_keys is not None:
         for start in range(0, len(data), CHUNK_ROWS):
@@ -451,8 +459,9 @@ def _run_stages(data_dir, run, manifest, task_model, stage, config, resume, prog
                    config, device, verbose)
 
 
-def _leaf_features(codec: SpecCodec, keys) -> torch.Tensor:
-    """Bool ``[codec.dim]``: the features of the leaves ``keys`` (a key names a leaf or its last part)."""
+def _leaf_features(codec: SpecCodec, keys, option: str) -> torch.Tensor:
+    """Bool ``[codec.dim]``: the features of the leaves ``keys`` (a key names a leaf or its last part;
+    ``option`` names the setting they came from, for the error)."""
     flags, named = [], set()
     for key, size in zip(codec.keys, codec.sizes):
         name = key if isinstance(key, str) else key[-1]
@@ -460,8 +469,31 @@ def _leaf_features(codec: SpecCodec, keys) -> torch.Tensor:
         named.add(name)
     unknown = sorted(set(keys) - named)
     if unknown:
-        raise ValueError(f"likelihood_fourier_keys {unknown} are not state leaves; the state has {sorted(named)}")
+        raise ValueError(f"{option} {unknown} are not state leaves; the state has {sorted(named)}")
     return torch.tensor(flags, dtype=torch.bool)
+
+
+#: bounded integer leaves with at most this many values are read one-hot by a selecting likelihood
+LIKELIHOOD_ONEHOT_CLASSES = 64
+
+
+def _likelihood_state_inputs(codec: SpecCodec, keys) -> tuple[list, list]:
+    """``(state_features, state_classes)`` of :class:`~torchrl_voila.modules.LikelihoodModel` for the
+    leaves ``keys``: a bounded integer leaf stored as a number (a configuration id) with at most
+    :data:`LIKELIHOOD_ONEHOT_CLASSES` values is read one-hot, one ``(index, low, classes)`` row per
+    element; every other selected feature as it is."""
+    selected = _leaf_features(codec, keys, "likelihood_state_keys")
+    features, classes, start = [], [], 0
+    for (_, leaf), (kind, _), size in zip(codec.leaves, codec.kinds, codec.sizes):
+        rows = range(start, start + size)
+        bounds = _integer_range(leaf) if kind == "continuous" else None
+        if bounds is not None and int((bounds[1] - bounds[0]).max()) + 1 <= LIKELIHOOD_ONEHOT_CLASSES:
+            low, high = (bound.reshape(-1).tolist() for bound in bounds)
+            classes += [(i, lo, hi - lo + 1) for i, lo, hi in zip(rows, low, high) if selected[i]]
+        else:
+            features += [i for i in rows if selected[i]]
+        start += size
+    return features, classes
 
 
 def _observation_ids(task_model, observations: torch.Tensor) -> torch.Tensor:

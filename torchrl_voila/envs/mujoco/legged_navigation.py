@@ -184,6 +184,19 @@ class LeggedNavigation(RobotProblem):
     #: Random-policy data start anywhere free, facing anywhere: from the task's start a
     #: random walk of 200 steps hardly leaves the left third of the scene.
     exploration_kwargs = {"start_region": (-9.5, 9.5, -9.5, 9.5), "initial_yaw": None}
+    #: The camera sees the robot's pose and the walls, not its velocities or joints.
+    likelihood_state_keys = ("position", "orientation", "wall_config")
+    #: The learned likelihood: a gaussian of the frame's latent given the pose, fit by maximum
+    #: likelihood (a regression), Fourier features of the position only, on uniform minibatches.
+    #: On the localisation test it ranks the true pose first in 27 / 22 / 17 % of frames (walls
+    #: 1 / 2 / 3), where the package's default InfoNCE likelihood is flat (0 / 0 / 0 %);
+    #: docs/results.md, "The likelihood's localisation".
+    training_defaults = {
+        "likelihood_form": "gaussian_shared", "likelihood_nll_weight": 1.0, "likelihood_contrastive_weight": 0.0,
+        "likelihood_hidden_dim": 256, "likelihood_batch_size": 256, "likelihood_cluster_size": 1,
+        "likelihood_fourier_keys": ("position",), "likelihood_fourier_scale": 1.5, "likelihood_steps": 12000,
+        "likelihood_ensemble": 1,
+    }
 
     def __init__(
         self,
