@@ -239,9 +239,12 @@ _DEVICE_SETTINGS = {
     # share over common particles makes the first iteration a paired one-step comparison of
     # the actions. leaf_bound="model" uses what a problem declares its leaf to be (Navigation:
     # an upper bound; RockSample: a lower one for "exit", an upper one for "tour"); capping the
-    # soft backup at Navigation's is what made its return rise with the budget.
+    # soft backup at Navigation's is what made its return rise with the budget. FloorPositioning:
+    # the belief-level leaf (its full-information leaf valued an ambiguous belief as if the
+    # floor were known, so the search saw no value in looking at the stubs).
     "cpu": {
         "default": dict(num_simulations=1000, num_particles=20_000, leaf_bound="model"),
+        "FloorPositioning": dict(belief_leaf=True),
         "MARS": dict(num_simulations=4000),
         "Navigation": dict(num_simulations=12_000, depth_alpha=0.5, common_particles=True, root_uniform_share=1.0,
                            final_action="q"),
