@@ -164,7 +164,8 @@ def test_a_bounded_integer_leaf_is_read_one_hot():
 def test_a_problems_training_defaults_fill_only_the_fields_left_at_their_defaults(data_dir, tmp_path, monkeypatch):
     monkeypatch.setattr(FloorPositioning, "training_defaults",
                         {"likelihood_hidden_dim": 24, "likelihood_steps": 3, "likelihood_form": "gaussian_shared",
-                         "likelihood_nll_weight": 1.0, "likelihood_contrastive_weight": 0.0}, raising=False)
+                         "likelihood_nll_weight": 1.0, "likelihood_contrastive_weight": 0.0,
+                         "likelihood_exponent": 0.1}, raising=False)
     train_voila(data_dir, tmp_path / "declared", config=TINY, **QUIET)
     recorded = json.loads((tmp_path / "declared" / "config.json").read_text())["config"]
     # likelihood_steps=2 is TINY's own value, so it stays; the fields TINY leaves alone follow the problem
@@ -172,9 +173,11 @@ def test_a_problems_training_defaults_fill_only_the_fields_left_at_their_default
         24, 2, "gaussian_shared")
     model = LearnedPOMDPModel.load(tmp_path / "declared" / "learned_model.pt", FloorPositioning())
     assert model.likelihood.form == "gaussian_shared" and model.likelihood.net.cond_projection.out_features == 24
+    assert model.likelihood_exponent == 0.1  # saved with the model
     off = TrainingConfig(**{**TINY.__dict__, "problem_defaults": False})
     train_voila(data_dir, tmp_path / "off", config=off, **QUIET)
     assert json.loads((tmp_path / "off" / "config.json").read_text())["config"]["likelihood_form"] == "joint"
+    assert LearnedPOMDPModel.load(tmp_path / "off" / "learned_model.pt", FloorPositioning()).likelihood_exponent == 0.3
     monkeypatch.setattr(FloorPositioning, "training_defaults", {"likelihood_width": 8})
     with pytest.raises(ValueError, match=r"\['likelihood_width'\] are not TrainingConfig fields"):
         train_voila(data_dir, tmp_path / "bad", config=TINY, **QUIET)

@@ -42,7 +42,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         ("likelihood_local_turn", float), ("likelihood_form", str),
                         ("likelihood_nll_weight", float), ("likelihood_fourier_keys", str),
                         ("likelihood_contrastive_weight", float), ("likelihood_state_keys", str),
-                        ("likelihood_hidden_dim", int),
+                        ("likelihood_hidden_dim", int), ("likelihood_exponent", float),
                         ("sampler_fourier_features", int),
                         ("sampler_fourier_scale", float), ("generator_hidden_dim", int), ("learning_rate", float),
                         ("lr_schedule", str), ("lr_final_fraction", float),

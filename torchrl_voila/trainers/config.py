@@ -165,6 +165,9 @@ class TrainingConfig:
     generator_hidden_dim: int | None = None
     #: width of the likelihood's MLP (None: hidden_dim)
     likelihood_hidden_dim: int | None = None
+    #: the tempering ``beta`` the learned model is saved with (``exp(l)^beta``; None: the model's
+    #: default, ``LearnedPOMDPModel``'s 0.3); not a stage's input, so outside the provenance
+    likelihood_exponent: float | None = None
     learning_rate: float = 1e-3
     #: ``"cosine"`` (decay to ``lr_final_fraction * learning_rate`` over each stage) or ``"constant"``
     lr_schedule: str = "cosine"
@@ -262,6 +265,8 @@ class TrainingConfig:
             raise ValueError(f"generator_hidden_dim must be >= 1 or None, got {self.generator_hidden_dim}")
         if self.likelihood_hidden_dim is not None and int(self.likelihood_hidden_dim) < 1:
             raise ValueError(f"likelihood_hidden_dim must be >= 1 or None, got {self.likelihood_hidden_dim}")
+        if self.likelihood_exponent is not None and not 0 < self.likelihood_exponent <= 1:
+            raise ValueError(f"likelihood_exponent must be in (0, 1] or None, got {self.likelihood_exponent}")
         if self.transition_model not in TRANSITION_MODELS:
             raise ValueError(f"transition_model must be one of {TRANSITION_MODELS}, got {self.transition_model!r}")
         if self.transition_input not in ("classes", "vector"):

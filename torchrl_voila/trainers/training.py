@@ -537,6 +537,7 @@ def _finish(run, summary, summary_path, record, stages, nets, encoder, network_k
             transition_residual=config.transition_residual,
             # the problem's flag, recorded with the model: exact dynamics are drawn at omega = 0
             transition_temperature=0.0 if task_model.deterministic_dynamics else 1.0,
+            **({} if config.likelihood_exponent is None else {"likelihood_exponent": config.likelihood_exponent}),
             device=device,
         )
         summary["transition_model"] = config.transition_model

@@ -189,13 +189,14 @@ class LeggedNavigation(RobotProblem):
     #: The learned likelihood: a gaussian of the frame's latent given the pose, fit by maximum
     #: likelihood (a regression), Fourier features of the position only, on uniform minibatches.
     #: On the localisation test it ranks the true pose first in 27 / 22 / 17 % of frames (walls
-    #: 1 / 2 / 3), where the package's default InfoNCE likelihood is flat (0 / 0 / 0 %);
-    #: docs/results.md, "The likelihood's localisation".
+    #: 1 / 2 / 3), where the package's default InfoNCE likelihood is flat (0 / 0 / 0 %). It is
+    #: sharper than the InfoNCE one the model's default tempering (0.3) suits: the filter keeps
+    #: the true walls and 0.26 m at 0.1 (docs/results.md, "The likelihood's localisation").
     training_defaults = {
         "likelihood_form": "gaussian_shared", "likelihood_nll_weight": 1.0, "likelihood_contrastive_weight": 0.0,
         "likelihood_hidden_dim": 256, "likelihood_batch_size": 256, "likelihood_cluster_size": 1,
         "likelihood_fourier_keys": ("position",), "likelihood_fourier_scale": 1.5, "likelihood_steps": 12000,
-        "likelihood_ensemble": 1,
+        "likelihood_ensemble": 1, "likelihood_exponent": 0.1,
     }
 
     def __init__(
