@@ -23,7 +23,7 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 TINY = RSACConfig(hidden_dim=8, mlp_cells=8, num_envs=2, slice_len=4, batch_size=16, learning_starts=8,
                   updates_per_frame=0.1, eval_every=20, eval_episodes=4)
 TIGER10 = {"max_episode_steps": 10}
-FRAMES_TIGER = 12_800  # 3,200 updates of 32 whole 20-step episodes
+FRAMES_TIGER = 16_000  # the Tiger preset's decay_frames: 3,200 updates of 64 whole 20-step episodes
 
 
 def _filled_buffer(config, frames=40):
@@ -204,8 +204,10 @@ def test_policy_keeps_memory_across_calls_and_resets_at_is_init():
     assert int(policy.state["last_action"]) == int(fresh.state["last_action"])
 
 
-def test_resume_reproduces_the_uninterrupted_run_bit_for_bit(tmp_path):
-    config = RSACConfig(**{**TINY.__dict__, "eval_every": 20})  # a checkpoint after every 20-frame batch
+@pytest.mark.parametrize("extra", [{}, {"lr_schedule": "cosine", "lr_final": 0.1, "decay_frames": 40,
+                                     "actor_ema": 0.9}], ids=["plain", "schedule_and_average"])
+def test_resume_reproduces_the_uninterrupted_run_bit_for_bit(tmp_path, extra):
+    config = RSACConfig(**{**TINY.__dict__, "eval_every": 20, **extra})  # a checkpoint after every 20-frame batch
     straight = train_rsac("tiger", tmp_path / "straight", frames=60, problem_kwargs=TIGER10, config=config,
                           progress=False, verbose=False, logger="none")
     train_rsac("tiger", tmp_path / "split", frames=20, problem_kwargs=TIGER10, config=config, progress=False,
@@ -215,11 +217,85 @@ def test_resume_reproduces_the_uninterrupted_run_bit_for_bit(tmp_path):
     assert straight["updates"] == resumed["updates"] == 6
     a = torch.load(tmp_path / "straight" / "checkpoints" / "rsac.pt", weights_only=True)["state"]
     b = torch.load(tmp_path / "split" / "checkpoints" / "rsac.pt", weights_only=True)["state"]
-    for part in ("actor", "loss"):
+    parts = ("actor", "loss") + (("actor_average",) if extra else ())
+    if extra:
+        assert a["lr_scheduler"] == b["lr_scheduler"] and a["lr_scheduler"]["last_epoch"] == 4  # 4 decay updates, then held
+    for part in parts:
         assert a[part].keys() == b[part].keys()
         for key in a[part]:
             assert torch.equal(a[part][key], b[part][key]), f"{part}.{key} differs after resuming"
     assert straight["evaluations"][-1]["mean_return"] == resumed["evaluations"][-1]["mean_return"]
+
+
+@pytest.mark.parametrize("schedule, expected", [("linear", [1 - 0.8 / 3, 0.2, 0.2]), ("cosine", [0.8, 0.2, 0.2]),
+                                                ("constant", [1.0, 1.0, 1.0])])
+def test_learning_rate_follows_its_schedule_then_holds(tmp_path, schedule, expected):
+    """6 decay updates (60 frames at 0.1 updates per frame) from 1e-3 to 0.2e-3; evaluated after 2, 6 and 8 updates."""
+    config = RSACConfig(**{**TINY.__dict__, "lr_schedule": schedule, "lr_final": 0.2,
+                           "decay_frames": None if schedule == "constant" else 60})
+    summary = train_rsac("tiger", tmp_path, frames=80, problem_kwargs=TIGER10, config=config, progress=False,
+                         verbose=False, logger="none")
+    seen = [(e["updates"], e["learning_rate"]) for e in summary["evaluations"] if e["frames"] in (20, 60, 80)]
+    assert [u for u, _ in seen] == [2, 6, 8]
+    assert [lr for _, lr in seen] == pytest.approx([1e-3 * f for f in expected], rel=1e-6)
+    state = torch.load(tmp_path / "checkpoints" / "rsac.pt", weights_only=True)["state"]
+    for group in state["optimizer"]["param_groups"]:  # the actor, both critics and the temperature alike
+        assert group["lr"] == pytest.approx(1e-3 * expected[-1], rel=1e-6)
+
+
+def test_target_entropy_moves_to_its_final_value_then_holds(tmp_path):
+    """0.2 -> 0.05 of log(3) over 4 updates (40 frames); each batch's 2 updates log their mean target."""
+    config = RSACConfig(**{**TINY.__dict__, "target_entropy_final": 0.05, "decay_frames": 40})
+    train_rsac("tiger", tmp_path, frames=60, problem_kwargs=TIGER10, config=config, progress=False, verbose=False,
+               logger="none")
+    state = torch.load(tmp_path / "checkpoints" / "rsac.pt", weights_only=True)["state"]
+    per_update = [0.2, 0.1625, 0.125, 0.0875, 0.05, 0.05]
+    expected = [(per_update[i] + per_update[i + 1]) / 2 * math.log(3) for i in (0, 2, 4)]
+    assert [m["target_entropy"] for _, m in state["history"]] == pytest.approx(expected, rel=1e-6)
+    assert float(state["loss"]["target_entropy"]) == pytest.approx(0.05 * math.log(3), rel=1e-6)
+
+
+def test_schedule_fields_are_checked():
+    with pytest.raises(ValueError, match="target_entropy_final=0.05 needs decay_frames"):
+        RSACConfig(target_entropy_final=0.05).validate()
+    with pytest.raises(ValueError, match="target_entropy_final must be a number in \\(0, 1\\]"):
+        RSACConfig(target_entropy_final=0.0, decay_frames=100).validate()
+    with pytest.raises(ValueError, match="lr_schedule='linear' needs decay_frames"):
+        RSACConfig(lr_schedule="linear").validate()
+    with pytest.raises(ValueError, match="lr_schedule must be one of 'constant', 'linear', 'cosine'"):
+        RSACConfig(lr_schedule="step", decay_frames=10).validate()
+    with pytest.raises(ValueError, match="lr_final must be a number in \\[0, 1\\]"):
+        RSACConfig(lr_schedule="linear", decay_frames=100, lr_final=2.0).validate()
+    with pytest.raises(ValueError, match="actor_ema must be a float in \\(0, 1\\)"):
+        RSACConfig(actor_ema=1.0).validate()
+
+
+def test_played_actor_is_the_polyak_average_of_the_live_one(tmp_path):
+    """actor_ema=0.9: after two updates the checkpointed actor is 0.9 w1 + 0.1 w2 of the live weights w1, w2."""
+    config = RSACConfig(**{**TINY.__dict__, "updates_per_frame": 0.05, "actor_ema": 0.9})  # 1 update per 20 frames
+
+    def live_and_played(frames):
+        summary = train_rsac("tiger", tmp_path, frames=frames, problem_kwargs=TIGER10, config=config, progress=False,
+                             verbose=False, logger="none")
+        state = torch.load(tmp_path / "checkpoints" / "rsac.pt", weights_only=True)["state"]
+        live = {k[len("actor_network_params."):]: v for k, v in state["loss"].items()
+                if k.startswith("actor_network_params.")}
+        return summary, live, state["actor"]
+
+    _, first, played_first = live_and_played(20)  # the first update: the average starts at the live weights
+    summary, second, played = live_and_played(40)
+    assert summary["updates"] == 2
+    weights = [k for k in played if k in second and second[k].is_floating_point()]
+    assert len(weights) >= 6
+    for key in weights:
+        torch.testing.assert_close(played_first[key], first[key], rtol=0, atol=0)
+        torch.testing.assert_close(played[key], 0.9 * first[key] + 0.1 * second[key], rtol=1e-6, atol=1e-7)
+    assert any(not torch.equal(played[k], second[k]) for k in weights)
+    final = summary["final"]
+    assert set(final["online"]) >= {"mean_return", "episodes"}  # the live actor, evaluated beside the average
+    planner = RSACPlanner(make_model("tiger", **TIGER10), run=tmp_path)  # the bench plays the average
+    for key, value in planner.actor.state_dict().items():
+        assert torch.equal(value, played[key])
 
 
 def test_trained_run_goes_through_the_bench_harness(tmp_path):
@@ -277,6 +353,22 @@ def test_cli_train_rl_errors_name_the_flag(tmp_path, capsys):
     assert not (tmp_path / "r").exists()
 
 
+def test_cli_preset_gives_the_tiger_settings_and_flags_override_them():
+    import argparse
+
+    from torchrl_voila.cli.train_rl import config_from_args, configure
+
+    parser = argparse.ArgumentParser()
+    configure(parser)
+    args = parser.parse_args(["--problem", "tiger", "--frames", "16000", "--out", "r", "--preset", "tiger", "--seed", "2",
+                              "--target-entropy-final", "0.1"])
+    config = config_from_args(args)
+    assert config == RSACConfig.preset("tiger", seed=2, target_entropy_final=0.1)
+    assert (config.slice_len, config.lr_schedule, config.decay_frames) == (20, "linear", 16_000)
+    with pytest.raises(ValueError, match="unknown recurrent-SAC preset 'cartpole'; known: tiger"):
+        RSACConfig.preset("cartpole")
+
+
 def test_image_observations_go_through_a_cnn_trained_with_each_network():
     from torchrl.data import Bounded, Categorical
 
@@ -318,27 +410,24 @@ def test_tiger_optimum_of_the_test_below():
     assert _tiger_optimum(make_model("tiger", max_episode_steps=1)) == -1.0  # one step: listen beats a door
 
 
-@pytest.mark.long  # about 3 minutes of an idle core (17 min at load 6): outside the default run
-def test_recurrent_sac_learns_tiger_to_within_twenty_five_percent_of_the_optimum(tmp_path):
-    """12,800 transitions (3,200 updates) reach 82 % of the optimum (15.86 of 19.25; docs/results.md).
+@pytest.mark.long  # about 2.5 minutes of an idle core (4 at load 4-5): outside the default run
+def test_recurrent_sac_with_the_tiger_preset_learns_tiger_to_within_fifteen_percent_of_the_optimum(tmp_path):
+    """The preset (16,000 transitions, 3,200 updates of 64 whole episodes) reads 89.6 % of the optimum (17.25 of 19.25).
 
-    A guard of the fixes (before them, runs of 16,000 transitions ended at -68 or -20), not
-    issue 18's 90 %, which no run reached. Evaluated on 20,000 episodes (95 % CI +-0.4; 500
-    gave +-2.4), the learner oscillates between checkpoints: this seed reads 82 / 80 / 76 /
-    67 % at 12,800 / 16,000 / 19,200 / 22,400 transitions and 81-89 % from 28,800 to 48,000;
-    seed 1 reads 94 % at 12,800. The old bound, 80 % at 22,400 (87 % there on the tree of
-    f1df4d5, before the burn-in sampler of 0bb2e1a, the likely cause of the changed random
-    stream), failed at 67 %. 75 % sits 7 points below this seed's 12,800 reading.
+    Issue 18 asks 90 %. Evaluated on 20,000 episodes (95 % CI +-0.4) with the actor's Polyak
+    average, this seed's last three checkpoints read 90 / 90 / 90 % (12,800 / 14,400 /
+    16,000), seed 1 88 / 88 / 88 %, seed 2 87 / 82 / 85 % (docs/results.md "Tiger to 90 %").
+    Before the late schedules and the larger batch, one run's last checkpoint was a draw from
+    65-94 %. The bound is the lowest final reading of the three seeds.
     """
-    config = RSACConfig(hidden_dim=32, mlp_cells=32, num_envs=16, frames_per_batch=320, slice_len=20, batch_size=640,
-                        reward_scale=0.1, learning_starts=1600, learning_rate=3e-3, tau=0.05,
-                        updates_per_frame=0.25, eval_every=FRAMES_TIGER, eval_episodes=20_000)
+    config = RSACConfig.preset("tiger", eval_every=FRAMES_TIGER, eval_episodes=20_000)
     summary = train_rsac("tiger", tmp_path / "run", frames=FRAMES_TIGER, config=config, progress=False,
                          verbose=False, logger="none")
     optimum = _tiger_optimum(make_model("tiger"))
     final = summary["final"]
+    assert summary["updates"] == 3_200 and final["learning_rate"] == pytest.approx(3e-4)  # the decay ran to its end
     assert final["episodes"] == 20_000 and final["mean_steps"] == 100  # the project's Tiger: 100-step episodes
-    assert final["mean_return"] >= 0.75 * optimum, (final, optimum)
+    assert final["mean_return"] >= 0.85 * optimum, (final, optimum)
 
 
 @pytest.mark.slow  # a VOiLA autoencoder stage, then recurrent SAC through it: about 4 s idle, 8 s loaded

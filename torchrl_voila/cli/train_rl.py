@@ -24,20 +24,24 @@ __all__ = ["configure", "run", "config_from_args"]
 _FIELDS = (("hidden_dim", int), ("mlp_cells", int), ("num_envs", int), ("frames_per_batch", int), ("slice_len", int),
            ("burn_in", int), ("batch_size", int), ("buffer_size", int), ("learning_rate", float), ("updates_per_frame", float),
            ("learning_starts", int), ("tau", float), ("target_entropy_weight", float), ("alpha_init", float),
-           ("reward_scale", float), ("eval_every", int), ("eval_episodes", int), ("seed", int))
+           ("reward_scale", float), ("lr_schedule", str), ("lr_final", float), ("target_entropy_final", float),
+           ("decay_frames", int),
+           ("actor_ema", float), ("eval_every", int), ("eval_episodes", int), ("seed", int))
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    from torchrl_voila.rl.config import RSACConfig
+    from torchrl_voila.rl.config import PRESETS, RSACConfig
 
     defaults = RSACConfig()
     parser.add_argument("--problem", required=True, help="registered problem, e.g. tiger, floor_positioning")
     parser.add_argument("--problem-kwargs", nargs="*", default=[], metavar="KEY=VALUE", help="problem arguments")
     parser.add_argument("--frames", type=int, required=True, help="environment transitions to train on")
+    parser.add_argument("--preset", default=None, choices=sorted(PRESETS),
+                        help="start from the settings found for a problem (docs/rl.md); the flags below override them")
     parser.add_argument("--out", required=True, help="run folder (checkpoint, logs, summary)")
     for field, kind in _FIELDS:
         parser.add_argument("--" + field.replace("_", "-"), type=kind, default=None,
-                            help=f"default {getattr(defaults, field)}")
+                            help=f"default {getattr(defaults, field)} (or the preset's)")
     parser.add_argument("--encoder", default=None, metavar="RUN_OR_FILE",
                         help="image problems: VOiLA's frozen image encoder (a `voila train` run folder or its "
                              "learned_model.pt); the networks then read its latent instead of the frames")
@@ -56,7 +60,8 @@ def config_from_args(args: argparse.Namespace):
     overrides = {field: getattr(args, field) for field, _ in _FIELDS if getattr(args, field, None) is not None}
     if args.device is not None:
         overrides["device"] = args.device
-    config = dataclasses.replace(RSACConfig(), **overrides)
+    base = RSACConfig() if getattr(args, "preset", None) is None else RSACConfig.preset(args.preset)
+    config = dataclasses.replace(base, **overrides)
     try:
         return config.validate()
     except ValueError as err:

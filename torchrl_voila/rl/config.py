@@ -1,23 +1,38 @@
 """Hyperparameters of recurrent discrete SAC (the paper's RL baseline), as one dataclass.
 
 The VOiLA paper uses the official recurrent-SAC code (Ni et al., 2022) and states none of its
-hyperparameters. These defaults are a starting point; the Tiger settings that reach 87 % of
-the optimum are in docs/rl.md ("Tiger") and in the long test of tests/test_rsac.py.
+hyperparameters. These defaults are a starting point; the Tiger settings (85-90 % of the
+optimum at 16,000 transitions over seeds 0-2) are the preset ``RSACConfig.preset("tiger")``
+(docs/rl.md "Tiger"), which the long test of tests/test_rsac.py trains.
 """
 from __future__ import annotations
 
 import dataclasses
 import math
 
-__all__ = ["RSACConfig", "ARCHITECTURE_FIELDS"]
+__all__ = ["RSACConfig", "ARCHITECTURE_FIELDS", "LR_SCHEDULES", "PRESETS"]
 
 #: Fields a run folder's networks and data depend on: resuming under other values is refused.
 #: ``frames``, evaluation and checkpoint spacing may change between calls.
 ARCHITECTURE_FIELDS = (
     "hidden_dim", "mlp_cells", "num_envs", "frames_per_batch", "slice_len", "burn_in", "batch_size", "buffer_size",
     "learning_rate", "updates_per_frame", "learning_starts", "tau", "target_entropy_weight", "alpha_init",
-    "reward_scale", "loss_function", "grad_clip", "seed",
+    "reward_scale", "loss_function", "grad_clip", "lr_schedule", "lr_final", "target_entropy_final", "decay_frames", "actor_ema",
+    "seed",
 )
+#: Named settings (:meth:`RSACConfig.preset`, ``voila train-rl --preset NAME``): what was found to
+#: learn each problem (docs/rl.md), with ``decay_frames`` the run length they were measured at.
+PRESETS: dict[str, dict] = {
+    # 20-step training episodes, each slice a whole one (16 envs x 20 steps a batch), 64 of them an update;
+    # docs/rl.md "Tiger" and docs/results.md "Tiger to 90 %": 89.6 / 88.1 / 85.1 % of the optimum (seeds 0 / 1 / 2)
+    "tiger": dict(hidden_dim=32, mlp_cells=32, num_envs=16, frames_per_batch=320, slice_len=20, batch_size=1280,
+                  reward_scale=0.1, learning_starts=1600, learning_rate=3e-3, tau=0.05, updates_per_frame=0.25,
+                  target_entropy_final=0.05, lr_schedule="linear", lr_final=0.1, decay_frames=16_000,
+                  actor_ema=0.99),
+}
+
+#: Learning-rate schedules (``lr_schedule``): ``torch.optim.lr_scheduler`` classes, stepped once per update.
+LR_SCHEDULES = ("constant", "linear", "cosine")
 
 
 @dataclasses.dataclass
@@ -61,6 +76,26 @@ class RSACConfig:
             action paying +10 w.p. 0.85 and -100 otherwise (Tiger's door after one listen) is
             worth about +10.
         grad_clip: gradient norm clip (``None``: none).
+        lr_schedule: how the step size of every optimizer group moves over the first
+            ``decay_frames`` transitions: ``"constant"`` (no schedule), ``"linear"``
+            (``torch.optim.lr_scheduler.LinearLR``) or ``"cosine"`` (``CosineAnnealingLR``),
+            from ``learning_rate`` to ``lr_final * learning_rate``, held there afterwards.
+        lr_final: the step size at the end of the decay, as a fraction of ``learning_rate``.
+        target_entropy_final: where the target entropy goes over the first ``decay_frames``
+            transitions, as a fraction of the uniform policy's: it moves linearly from
+            ``target_entropy_weight`` (the loss's ``target_entropy`` buffer, set before each
+            update), then stays. ``None``: ``target_entropy_weight`` throughout. A low target
+            from the start stops exploration before anything is learnt; lowered late, it
+            lets the temperature fall, so the policy's softmax stops mixing in actions whose
+            values are close to the best one's.
+        decay_frames: transitions over which the schedules run (the updates due by then:
+            ``int(decay_frames * updates_per_frame)``); needed by either. A run continued
+            past it trains on at the final values.
+        actor_ema: decay of a Polyak (exponential moving) average of the actor's weights,
+            updated after every gradient step (``torch.optim.swa_utils.AveragedModel``):
+            the evaluations and the run's checkpointed actor (what ``voila bench --planner
+            rsac`` plays) use the average, while the collector acts with the live actor.
+            ``None``: no average, the live actor everywhere.
         eval_every: transitions between evaluations (and checkpoints).
         eval_episodes: episodes of each evaluation (run together in one batched env).
         seed: seed of the networks, the envs and the sampling.
@@ -84,10 +119,27 @@ class RSACConfig:
     reward_scale: float = 1.0
     loss_function: str = "l2"
     grad_clip: float | None = 10.0
+    lr_schedule: str = "constant"
+    lr_final: float = 1.0
+    target_entropy_final: float | None = None
+    decay_frames: int | None = None
+    actor_ema: float | None = None
     eval_every: int = 10_000
     eval_episodes: int = 100
     seed: int = 0
     device: str = "cpu"
+
+    @classmethod
+    def preset(cls, name: str, **overrides) -> "RSACConfig":
+        """The settings :data:`PRESETS` names, with ``overrides`` on top.
+
+        Examples:
+            >>> RSACConfig.preset("tiger", seed=1).slice_len, RSACConfig.preset("tiger", seed=1).seed
+            (20, 1)
+        """
+        if name not in PRESETS:
+            raise ValueError(f"unknown recurrent-SAC preset {name!r}; known: {', '.join(sorted(PRESETS))}")
+        return cls(**{**PRESETS[name], **overrides})
 
     def validate(self) -> "RSACConfig":
         """Check every field; raise ``ValueError`` naming the field and what it accepts."""
@@ -115,6 +167,26 @@ class RSACConfig:
                 raise ValueError(f"{name} must be a finite number in ({low:g}, {high:g}], got {value!r}")
         if self.grad_clip is not None and not (isinstance(self.grad_clip, (int, float)) and self.grad_clip > 0):
             raise ValueError(f"grad_clip must be a positive number or None, got {self.grad_clip!r}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"lr_schedule must be one of {', '.join(map(repr, LR_SCHEDULES))}, got {self.lr_schedule!r}")
+        if not isinstance(self.lr_final, (int, float)) or not 0.0 <= self.lr_final <= 1.0:
+            raise ValueError(f"lr_final must be a number in [0, 1] (a fraction of learning_rate), got {self.lr_final!r}")
+        if self.decay_frames is not None and (not isinstance(self.decay_frames, int)
+                                                 or isinstance(self.decay_frames, bool) or self.decay_frames < 1):
+            raise ValueError(f"decay_frames must be a positive int or None, got {self.decay_frames!r}")
+        if self.target_entropy_final is not None and (not isinstance(self.target_entropy_final, (int, float))
+                                                      or not 0.0 < self.target_entropy_final <= 1.0):
+            raise ValueError(f"target_entropy_final must be a number in (0, 1] (a fraction of the uniform policy's "
+                             f"entropy) or None, got {self.target_entropy_final!r}")
+        for name, on in (("lr_schedule", self.lr_schedule != "constant"),
+                         ("target_entropy_final", self.target_entropy_final is not None)):
+            if on and (self.decay_frames is None or int(self.decay_frames * self.updates_per_frame) < 1):
+                raise ValueError(f"{name}={getattr(self, name)!r} needs decay_frames (transitions over which it "
+                                 f"decays) with at least one update by then (decay_frames * updates_per_frame >= 1), "
+                                 f"got {self.decay_frames!r}")
+        if self.actor_ema is not None and not (isinstance(self.actor_ema, float) and 0.0 < self.actor_ema < 1.0):
+            raise ValueError(f"actor_ema must be a float in (0, 1) (the average's decay per update) or None, "
+                             f"got {self.actor_ema!r}")
         if self.loss_function not in ("smooth_l1", "l2", "l1"):
             raise ValueError(f"loss_function must be 'smooth_l1', 'l2' or 'l1', got {self.loss_function!r}")
         return self
@@ -122,6 +194,30 @@ class RSACConfig:
     def batch_frames(self, max_episode_steps: int) -> int:
         """Transitions per collector batch: ``frames_per_batch``, or ``num_envs`` whole episodes."""
         return self.frames_per_batch if self.frames_per_batch is not None else self.num_envs * int(max_episode_steps)
+
+    @property
+    def decay_updates(self) -> int:
+        """Updates over which the schedules run (``0`` without ``decay_frames``).
+
+        Examples:
+            >>> RSACConfig(lr_schedule="linear", lr_final=0.1, decay_frames=12_800, updates_per_frame=0.25).decay_updates
+            3200
+        """
+        return 0 if self.decay_frames is None else int(self.decay_frames * self.updates_per_frame)
+
+    def target_entropy_weight_at(self, update: int) -> float:
+        """The target entropy (a fraction of the uniform policy's) of the update numbered ``update`` (from 0).
+
+        Examples:
+            >>> config = RSACConfig(target_entropy_weight=0.2, target_entropy_final=0.05, decay_frames=400,
+            ...                     updates_per_frame=0.25)
+            >>> [round(config.target_entropy_weight_at(u), 4) for u in (0, 50, 100, 500)]
+            [0.2, 0.125, 0.05, 0.05]
+        """
+        if self.target_entropy_final is None:
+            return self.target_entropy_weight
+        progress = min(1.0, update / self.decay_updates)
+        return self.target_entropy_weight + progress * (self.target_entropy_final - self.target_entropy_weight)
 
     @property
     def sampled_slice_len(self) -> int:

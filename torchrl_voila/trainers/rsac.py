@@ -7,11 +7,15 @@ One iteration, repeated until ``frames`` transitions are collected:
    :class:`~torchrl.data.TensorDictReplayBuffer` of trajectories;
 2. ``updates_per_frame`` gradient steps per new transition: a
    :class:`~torchrl.data.SliceSampler` batch of slices (``burn_in + slice_len`` steps each),
-   :class:`~torchrl.objectives.DiscreteSACLoss` in recurrent mode (:func:`torchrl_voila.rl.loss.slice_loss`), one Adam step, a ``SoftUpdate``;
+   :class:`~torchrl.objectives.DiscreteSACLoss` in recurrent mode (:func:`torchrl_voila.rl.loss.slice_loss`), one Adam step, a ``SoftUpdate``,
+   with the target entropy of ``config.target_entropy_final``'s schedule, then a step of the
+   learning-rate schedule (``config.lr_schedule``) and of the actor's Polyak average
+   (``config.actor_ema``), when asked for;
 3. every ``eval_every`` transitions (and at the end): a batched evaluation
-   (:func:`torchrl_voila.rl.evaluation.evaluate_actor`), metrics to a TorchRL logger, and a
+   (:func:`torchrl_voila.rl.evaluation.evaluate_actor`) of the actor's average (with
+   ``actor_ema``; the live actor's result beside it, ``"online"``) or of the live actor, metrics to a TorchRL logger, and a
    sealed checkpoint of everything the next iteration depends on (networks, targets,
-   temperature, optimizer, replay buffer, every RNG), written atomically.
+   temperature, optimizer, schedule, averaged actor, replay buffer, every RNG), written atomically.
 
 Because a batch starts with a reset, a checkpoint between batches is the whole state: a run
 resumed from it reproduces the uninterrupted run bit for bit.
@@ -29,6 +33,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import time
 import warnings
@@ -36,6 +41,8 @@ from pathlib import Path
 from typing import Any, Callable
 
 import torch
+from torch.optim.lr_scheduler import CosineAnnealingLR, LinearLR
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
 from torchrl.envs.utils import ExplorationType
@@ -99,6 +106,26 @@ def _differences(state: dict, problem: dict, config: RSACConfig) -> list[str]:
         if recorded.get(field) != value:
             out.append(f"{field}={recorded.get(field)!r}, now {field}={value!r}")
     return out
+
+
+def _lr_scheduler(optimizer, config: RSACConfig):
+    """The ``torch.optim.lr_scheduler`` of ``config.lr_schedule`` (``None``: constant), stepped once per update.
+
+    Stepped for the first ``config.decay_updates`` updates only, then left alone: the step
+    size stays at ``lr_final * learning_rate`` (a cosine stepped past ``T_max`` would rise again).
+    """
+    if config.lr_schedule == "linear":
+        return LinearLR(optimizer, start_factor=1.0, end_factor=config.lr_final, total_iters=config.decay_updates)
+    if config.lr_schedule == "cosine":
+        return CosineAnnealingLR(optimizer, T_max=config.decay_updates, eta_min=config.lr_final * config.learning_rate)
+    return None
+
+
+def _actor_average(actor, config: RSACConfig):
+    """The actor's Polyak average (``AveragedModel``, exponential, decay ``config.actor_ema``), or ``None``."""
+    if config.actor_ema is None:
+        return None
+    return AveragedModel(actor, multi_avg_fn=get_ema_multi_avg_fn(config.actor_ema))
 
 
 def _generators(env) -> dict[str, torch.Generator]:
@@ -207,6 +234,9 @@ def _run(problem, run, frames, problem_kwargs, problem_record, model, config, st
                          config)
     loss, target_updater = make_loss(nets, model.num_actions, model.discount, config)
     optimizer = torch.optim.Adam(loss.parameters(), lr=config.learning_rate)
+    scheduler = _lr_scheduler(optimizer, config)
+    average = _actor_average(nets.actor, config)
+    eval_actor = nets.actor if average is None else average.module
     buffer_rng = torch.Generator(device=device)
     buffer_rng.manual_seed(config.seed + 1)
     buffer = TensorDictReplayBuffer(
@@ -220,6 +250,10 @@ def _run(problem, run, frames, problem_kwargs, problem_record, model, config, st
     if state is not None:
         loss.load_state_dict(state["loss"])
         optimizer.load_state_dict(state["optimizer"])
+        if scheduler is not None:
+            scheduler.load_state_dict(state["lr_scheduler"])
+        if average is not None:
+            average.load_state_dict(state["actor_average"])
         buffer.load_state_dict(state["buffer"])
         done_frames, updates, wall_time = state["frames"], state["updates"], state["wall_time_s"]
         history, evaluations = list(state["history"]), list(state["evaluations"])
@@ -248,7 +282,13 @@ def _run(problem, run, frames, problem_kwargs, problem_record, model, config, st
             metrics = {}
             due = int(done_frames * config.updates_per_frame) - updates if done_frames >= config.learning_starts else 0
             for _ in range(max(0, due)):
+                if config.target_entropy_final is not None:  # TorchRL's formula: -weight * log(1 / num_actions)
+                    loss.target_entropy.fill_(config.target_entropy_weight_at(updates) * math.log(model.num_actions))
                 metrics = _update(loss, optimizer, target_updater, buffer, config, metrics)
+                if scheduler is not None and updates < config.decay_updates:
+                    scheduler.step()
+                if average is not None:
+                    average.update_parameters(nets.actor)
                 updates += 1
             metrics = {k: v / max(1, due) for k, v in metrics.items()}
             if metrics:
@@ -259,13 +299,18 @@ def _run(problem, run, frames, problem_kwargs, problem_record, model, config, st
             bar.update(batch.numel())
             last = done_frames >= target
             if done_frames >= next_eval or last:
-                result = evaluate_actor(problem, nets.actor, episodes=config.eval_episodes, seed=config.seed + 10_000,
-                                        problem_kwargs=problem_kwargs, device=device, encoder=encoder)
-                result = {"frames": done_frames, "updates": updates, **result}
+                evaluation = dict(episodes=config.eval_episodes, seed=config.seed + 10_000, problem_kwargs=problem_kwargs,
+                                  device=device, encoder=encoder)
+                result = {"frames": done_frames, "updates": updates, "learning_rate": optimizer.param_groups[0]["lr"],
+                          **evaluate_actor(problem, eval_actor, **evaluation)}
+                if average is not None:  # the live actor beside its average, on the same episodes
+                    result["online"] = evaluate_actor(problem, nets.actor, **evaluation)
                 evaluations.append(result)
                 for logger in loggers:
                     for key in ("mean_return", "success_rate", "mean_steps"):
                         logger.log_scalar(f"eval/{key}", result[key], step=done_frames)
+                    if average is not None:
+                        logger.log_scalar("eval/online_mean_return", result["online"]["mean_return"], step=done_frames)
                 bar.set_postfix(ret=f"{result['mean_return']:.2f}", success=f"{100 * result['success_rate']:.0f}%")
                 if verbose:
                     tqdm.write(f"train-rl {problem}: {done_frames} frames, {updates} updates: return "
@@ -274,8 +319,8 @@ def _run(problem, run, frames, problem_kwargs, problem_record, model, config, st
                 while next_eval <= done_frames:
                     next_eval += config.eval_every
                 elapsed = wall_time + time.perf_counter() - start
-                _save(run, problem_record, config, frames, done_frames, updates, elapsed, nets, loss, optimizer,
-                      buffer, buffer_rng, env, history, evaluations, encoder_state)
+                _save(run, problem_record, config, frames, done_frames, updates, elapsed, eval_actor, loss, optimizer,
+                      scheduler, average, buffer, buffer_rng, env, history, evaluations, encoder_state)
             if on_batch is not None:
                 on_batch(done_frames, metrics)
     finally:
@@ -307,6 +352,7 @@ def _update(loss, optimizer, target_updater, buffer, config, metrics) -> dict:
     target_updater.step()
     for key in ("loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy"):
         metrics[key] = metrics.get(key, 0.0) + float(out[key].detach())
+    metrics["target_entropy"] = metrics.get("target_entropy", 0.0) + float(loss.target_entropy)
     return metrics
 
 
@@ -316,8 +362,8 @@ def _summary(problem_record, frames, updates, wall_time, evaluations) -> dict:
             "evaluations": evaluations, "final": evaluations[-1] if evaluations else None}
 
 
-def _save(run, problem_record, config, frames, done_frames, updates, elapsed, nets, loss, optimizer, buffer,
-          buffer_rng, env, history, evaluations, encoder_state) -> None:
+def _save(run, problem_record, config, frames, done_frames, updates, elapsed, actor, loss, optimizer, scheduler,
+          average, buffer, buffer_rng, env, history, evaluations, encoder_state) -> None:
     state = {
         "problem": problem_record,
         "config": dataclasses.asdict(config),
@@ -325,9 +371,11 @@ def _save(run, problem_record, config, frames, done_frames, updates, elapsed, ne
         "frames": done_frames,
         "updates": updates,
         "wall_time_s": elapsed,
-        "actor": nets.actor.state_dict(),
-        "loss": loss.state_dict(),
+        "actor": actor.state_dict(),  # what RSACPlanner plays: the average with actor_ema, else the live actor
+        "loss": loss.state_dict(),  # the live actor's weights are among the loss's
         "optimizer": optimizer.state_dict(),
+        "lr_scheduler": None if scheduler is None else scheduler.state_dict(),
+        "actor_average": None if average is None else average.state_dict(),
         "buffer": buffer.state_dict(),
         "rng": capture_rng_state({"buffer": buffer_rng, **_generators(env)}),
         "history": history,
