@@ -28,11 +28,10 @@ estimates.
 """
 from __future__ import annotations
 
-import math
-
 import torch
 
 from torchrl_voila.planners.vopp.tree import VOPPTree
+from torchrl_voila.planners.vopp.widening import group_relative_weights
 
 __all__ = ["MAX_EDGE_MATES", "add_option_values", "commit_values"]
 
@@ -102,14 +101,8 @@ def add_option_values(tree: VOPPTree, model, sim_child: torch.Tensor, next_state
     pair_state = take_rows(next_state, pair_sim)
     observation = tree.node_observation.index_select(0, children.index_select(0, pair_child))
     log_weight = model._observation_log_prob(pair_state, action.index_select(0, pair_sim), observation).to(dtype)
-    log_weight = torch.nan_to_num(log_weight, nan=-math.inf)
-    top = torch.full((children.numel(),), -math.inf, dtype=dtype, device=device)
-    top = top.scatter_reduce_(0, pair_child, log_weight, "amax", include_self=True)
-    degenerate = ~torch.isfinite(top)  # no state explains the observation: equal weights
-    top = top.masked_fill_(degenerate, 0.0)
-    weight = torch.exp(log_weight - top.index_select(0, pair_child))
-    weight = torch.where(degenerate.index_select(0, pair_child), 1.0, weight)
     num = children.numel()
+    weight = group_relative_weights(log_weight, pair_child, num)
     weighted = torch.zeros(num, values.shape[1], dtype=dtype, device=device)
     weighted.index_add_(0, pair_child, weight.unsqueeze(1) * values.index_select(0, pair_sim))
     mass = torch.zeros(num, dtype=dtype, device=device).index_add_(0, pair_child, weight)

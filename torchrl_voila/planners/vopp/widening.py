@@ -26,7 +26,7 @@ import torch
 
 from torchrl_voila.planners.vopp.tree import VOPPTree, add_nodes, find_children, reserve_nodes
 
-__all__ = ["widen_children", "resample_within_children"]
+__all__ = ["widen_children", "resample_within_children", "group_relative_weights"]
 
 
 def _rank_within(group: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
@@ -108,6 +108,25 @@ def _join_existing(tree: VOPPTree, edges: torch.Tensor, edge_of: torch.Tensor, g
     return torch.where(num_children.index_select(0, edge_of) > 0, chosen, -1)
 
 
+def group_relative_weights(log_weight: torch.Tensor, group: torch.Tensor, num_groups: int) -> torch.Tensor:
+    """``exp(log_weight - max of its group)``: importance weights, each group's largest 1.
+
+    NaN log-weights count as ``-inf``; a group where every weight vanishes gets equal weights
+    (no state explains the observation: fall back to uniform rather than divide by zero).
+
+    Examples:
+        >>> group_relative_weights(torch.tensor([0.0, -1.0, -math.inf, -math.inf]), torch.tensor([0, 0, 1, 1]), 2)
+        tensor([1.0000, 0.3679, 1.0000, 1.0000])
+    """
+    log_weight = torch.nan_to_num(log_weight, nan=-math.inf)
+    top = torch.full((num_groups,), -math.inf, dtype=log_weight.dtype, device=log_weight.device)
+    top = top.scatter_reduce_(0, group, log_weight, "amax", include_self=True)
+    degenerate = ~torch.isfinite(top)
+    top = top.masked_fill_(degenerate, 0.0)
+    weight = torch.exp(log_weight - top.index_select(0, group))
+    return torch.where(degenerate.index_select(0, group), 1.0, weight)
+
+
 def resample_within_children(
     model,
     child: torch.Tensor,
@@ -126,15 +145,9 @@ def resample_within_children(
     device = child.device
     num = child.numel()
     log_weight = model._observation_log_prob(next_state, action, child_observation).to(torch.float64)
-    log_weight = torch.nan_to_num(log_weight, nan=-math.inf)
     nodes, group = torch.unique(child, return_inverse=True)
     num_groups = nodes.numel()
-    top = torch.full((num_groups,), -math.inf, dtype=log_weight.dtype, device=device)
-    top = top.scatter_reduce_(0, group, log_weight, "amax", include_self=True)
-    degenerate = ~torch.isfinite(top)
-    top = top.masked_fill_(degenerate, 0.0)
-    weight = torch.exp(log_weight - top.index_select(0, group))
-    weight = torch.where(degenerate.index_select(0, group), 1.0, weight)
+    weight = group_relative_weights(log_weight, group, num_groups)
     order = torch.argsort(group, stable=True)
     sorted_weight = weight.index_select(0, order)
     counts = torch.bincount(group, minlength=num_groups)
