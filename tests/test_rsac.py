@@ -23,7 +23,7 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 TINY = RSACConfig(hidden_dim=8, mlp_cells=8, num_envs=2, slice_len=4, batch_size=16, learning_starts=8,
                   updates_per_frame=0.1, eval_every=20, eval_episodes=4)
 TIGER10 = {"max_episode_steps": 10}
-FRAMES_TIGER = 16_000  # the Tiger preset's decay_frames: 3,200 updates of 64 whole 20-step episodes
+FRAMES_TIGER = 16_000  # the Tiger preset's decay_frames: 4,000 updates of 64 whole 20-step episodes
 
 
 def _filled_buffer(config, frames=40):
@@ -410,24 +410,24 @@ def test_tiger_optimum_of_the_test_below():
     assert _tiger_optimum(make_model("tiger", max_episode_steps=1)) == -1.0  # one step: listen beats a door
 
 
-@pytest.mark.long  # about 2.5 minutes of an idle core (4 at load 4-5): outside the default run
-def test_recurrent_sac_with_the_tiger_preset_learns_tiger_to_within_fifteen_percent_of_the_optimum(tmp_path):
-    """The preset (16,000 transitions, 3,200 updates of 64 whole episodes) reads 89.6 % of the optimum (17.25 of 19.25).
+@pytest.mark.long  # about 2.5 CPU minutes (137 s; 156 s of wall time at load 3-4): outside the default run
+def test_recurrent_sac_with_the_tiger_preset_learns_tiger_to_within_thirteen_percent_of_the_optimum(tmp_path):
+    """The preset (16,000 transitions, 4,000 updates of 64 whole episodes) reads 89.7 % of the optimum (17.27 of 19.25).
 
     Issue 18 asks 90 %. Evaluated on 20,000 episodes (95 % CI +-0.4) with the actor's Polyak
-    average, this seed's last three checkpoints read 90 / 90 / 90 % (12,800 / 14,400 /
-    16,000), seed 1 88 / 88 / 88 %, seed 2 87 / 82 / 85 % (docs/results.md "Tiger to 90 %").
-    Before the late schedules and the larger batch, one run's last checkpoint was a draw from
-    65-94 %. The bound is the lowest final reading of the three seeds.
+    average, this seed's last three checkpoints read 88.8 / 90.3 / 89.7 % (12,800 / 14,400 /
+    16,000 transitions), seed 1 92.6 / 93.3 / 93.9 %, seed 2 85.4 / 87.8 / 90.3 %
+    (docs/results.md "Tiger to 90 %"). Before the late schedules and the larger batch, one
+    run's last checkpoint was a draw from 65-94 %. 87 % sits 2.7 points below this reading.
     """
     config = RSACConfig.preset("tiger", eval_every=FRAMES_TIGER, eval_episodes=20_000)
     summary = train_rsac("tiger", tmp_path / "run", frames=FRAMES_TIGER, config=config, progress=False,
                          verbose=False, logger="none")
     optimum = _tiger_optimum(make_model("tiger"))
     final = summary["final"]
-    assert summary["updates"] == 3_200 and final["learning_rate"] == pytest.approx(3e-4)  # the decay ran to its end
+    assert summary["updates"] == 4_000 and final["learning_rate"] == pytest.approx(3e-4), final  # the decay ran out
     assert final["episodes"] == 20_000 and final["mean_steps"] == 100  # the project's Tiger: 100-step episodes
-    assert final["mean_return"] >= 0.85 * optimum, (final, optimum)
+    assert final["mean_return"] >= 0.87 * optimum, (final, optimum)
 
 
 @pytest.mark.slow  # a VOiLA autoencoder stage, then recurrent SAC through it: about 4 s idle, 8 s loaded
