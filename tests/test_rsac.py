@@ -411,14 +411,16 @@ def test_tiger_optimum_of_the_test_below():
 
 
 @pytest.mark.long  # about 2.5 CPU minutes (137 s; 156 s of wall time at load 3-4): outside the default run
-def test_recurrent_sac_with_the_tiger_preset_learns_tiger_to_within_thirteen_percent_of_the_optimum(tmp_path):
+def test_recurrent_sac_with_the_tiger_preset_learns_tiger_to_within_seventeen_percent_of_the_optimum(tmp_path):
     """The preset (16,000 transitions, 4,000 updates of 64 whole episodes) reads 89.7 % of the optimum (17.27 of 19.25).
 
     Issue 18 asks 90 %. Evaluated on 20,000 episodes (95 % CI +-0.4) with the actor's Polyak
     average, this seed's last three checkpoints read 88.8 / 90.3 / 89.7 % (12,800 / 14,400 /
-    16,000 transitions), seed 1 92.6 / 93.3 / 93.9 %, seed 2 85.4 / 87.8 / 90.3 %
-    (docs/results.md "Tiger to 90 %"). Before the late schedules and the larger batch, one
-    run's last checkpoint was a draw from 65-94 %. 87 % sits 2.7 points below this reading.
+    16,000 transitions), seed 1 92.6 / 93.3 / 93.9 %, seed 2 85.4 / 87.8 / 90.3 %, seeds 3 and
+    4 83 / 83 / 83 % and 84 / 82 / 84 % (docs/results.md "Tiger to 90 %"): each run settles,
+    at a level that depends on the seed. Before the late schedules and the larger batch, one
+    run swung between 65 and 94 % from checkpoint to checkpoint. The bound is the lowest
+    final reading of seeds 0-4.
     """
     config = RSACConfig.preset("tiger", eval_every=FRAMES_TIGER, eval_episodes=20_000)
     summary = train_rsac("tiger", tmp_path / "run", frames=FRAMES_TIGER, config=config, progress=False,
@@ -427,7 +429,7 @@ def test_recurrent_sac_with_the_tiger_preset_learns_tiger_to_within_thirteen_per
     final = summary["final"]
     assert summary["updates"] == 4_000 and final["learning_rate"] == pytest.approx(3e-4), final  # the decay ran out
     assert final["episodes"] == 20_000 and final["mean_steps"] == 100  # the project's Tiger: 100-step episodes
-    assert final["mean_return"] >= 0.87 * optimum, (final, optimum)
+    assert final["mean_return"] >= 0.83 * optimum, (final, optimum)
 
 
 @pytest.mark.slow  # a VOiLA autoencoder stage, then recurrent SAC through it: about 4 s idle, 8 s loaded

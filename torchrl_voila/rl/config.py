@@ -1,8 +1,8 @@
 """Hyperparameters of recurrent discrete SAC (the paper's RL baseline), as one dataclass.
 
 The VOiLA paper uses the official recurrent-SAC code (Ni et al., 2022) and states none of its
-hyperparameters. These defaults are a starting point; the Tiger settings (90-94 % of the
-optimum at 16,000 transitions over seeds 0-2) are the preset ``RSACConfig.preset("tiger")``
+hyperparameters. These defaults are a starting point; the Tiger settings (83-94 % of the
+optimum at 16,000 transitions over seeds 0-4) are the preset ``RSACConfig.preset("tiger")``
 (docs/rl.md "Tiger"), which the long test of tests/test_rsac.py trains.
 """
 from __future__ import annotations
@@ -24,7 +24,7 @@ ARCHITECTURE_FIELDS = (
 #: learn each problem (docs/rl.md), with ``decay_frames`` the run length they were measured at.
 PRESETS: dict[str, dict] = {
     # 20-step training episodes, each slice a whole one (16 envs x 20 steps a batch), 64 of them an update;
-    # docs/rl.md "Tiger" and docs/results.md "Tiger to 90 %": 89.7 / 93.9 / 90.3 % of the optimum (seeds 0 / 1 / 2)
+    # docs/rl.md "Tiger" and docs/results.md "Tiger to 90 %": 89.7 / 93.9 / 90.3 / 83.1 / 84.1 % of the optimum (seeds 0-4)
     "tiger": dict(hidden_dim=32, mlp_cells=32, num_envs=16, frames_per_batch=320, slice_len=20, batch_size=1280,
                   reward_scale=0.1, learning_starts=1600, learning_rate=3e-3, tau=0.05, updates_per_frame=0.25,
                   target_entropy_final=0.02, lr_schedule="linear", lr_final=0.1, decay_frames=16_000,
