@@ -11,3 +11,15 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="session")
+def floor_data_dir(tmp_path_factory):
+    """256 random-policy FloorPositioning transitions on disk, collected once per test run
+    (tests read them, none writes them)."""
+    from torchrl_voila.data import collect_transitions
+
+    folder = tmp_path_factory.mktemp("data") / "floor"
+    collect_transitions("floor_positioning", 256, folder, envs_per_worker=8, frames_per_batch=128,
+                        progress=False, verbose=False)
+    return folder

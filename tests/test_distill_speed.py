@@ -7,7 +7,6 @@ import math
 import pytest
 import torch
 
-from torchrl_voila.data import collect_transitions
 from torchrl_voila.envs import LearnedPOMDPModel
 from torchrl_voila.modules import Denoiser, Generator, ode_sample
 from torchrl_voila.objectives import DistillationLoss
@@ -23,14 +22,6 @@ TINY = TrainingConfig(
     likelihood_ensemble=1,
 )
 QUIET = dict(progress=False, verbose=False, logger="none")
-
-
-@pytest.fixture(scope="module")
-def data_dir(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("data") / "floor"
-    collect_transitions("floor_positioning", 256, folder, envs_per_worker=8, frames_per_batch=128,
-                        progress=False, verbose=False)
-    return folder
 
 
 def _teacher(hidden_dim=16, seed=0) -> Denoiser:
@@ -73,14 +64,14 @@ def test_warm_start_refuses_a_student_of_another_width():
         TrainingConfig(distill_init="copy").validate()
 
 
-def test_the_distill_stage_starts_from_the_teacher_when_asked(data_dir, tmp_path):
+def test_the_distill_stage_starts_from_the_teacher_when_asked(floor_data_dir, tmp_path):
     """One step at a negligible learning rate: the saved students are the warm-started teachers."""
     from torchrl_voila.trainers.config import build_networks
 
     config = dataclasses.replace(TINY, distill_steps=1, learning_rate=1e-12, lr_schedule="constant")
     for init in ("scratch", "teacher"):
         run = tmp_path / init
-        summary = train_voila(data_dir, run, config=dataclasses.replace(config, distill_init=init), **QUIET)
+        summary = train_voila(floor_data_dir, run, config=dataclasses.replace(config, distill_init=init), **QUIET)
         assert summary["stages"]["distill"]["cpu_time_s"] > 0
         state = load_checkpoint(run / "checkpoints" / "distill.pt", kind="stage")
         assert state["provenance"]["config"].get("distill_init") == (None if init == "scratch" else "teacher")
@@ -123,11 +114,11 @@ def test_teacher_agreement_is_zero_for_the_teacher_itself_and_fixed():
     assert torch.equal(check3.batch["noise"], check.batch["noise"])  # the same draws from the same stream
 
 
-def test_distillation_stops_on_a_plateau_and_the_run_is_complete(data_dir, tmp_path):
+def test_distillation_stops_on_a_plateau_and_the_run_is_complete(floor_data_dir, tmp_path):
     # a threshold no check can meet after the first: it stops after exactly `patience` more checks
     config = dataclasses.replace(TINY, distill_patience=2, distill_check_every=10, distill_min_improvement=0.99)
     steps = []
-    summary = train_voila(data_dir, tmp_path / "a", config=config, on_step=lambda s, k, m: steps.append((s, k)), **QUIET)
+    summary = train_voila(floor_data_dir, tmp_path / "a", config=config, on_step=lambda s, k, m: steps.append((s, k)), **QUIET)
     result = summary["stages"]["distill"]
     assert result["stopped_early_at"] == 30 and result["steps"] == 30
     assert max(k for s, k in steps if s == "distill") == 30
@@ -141,22 +132,22 @@ def test_distillation_stops_on_a_plateau_and_the_run_is_complete(data_dir, tmp_p
     LearnedPOMDPModel.load(summary["learned_model"])
     # resumed, the converged stage is not trained again
     again = []
-    train_voila(data_dir, tmp_path / "a", config=config, on_step=lambda s, k, m: again.append(s), **QUIET)
+    train_voila(floor_data_dir, tmp_path / "a", config=config, on_step=lambda s, k, m: again.append(s), **QUIET)
     assert again == []
     # deterministic: a second run stops at the same step with the same weights
-    other = train_voila(data_dir, tmp_path / "b", config=config, **QUIET)["stages"]["distill"]
+    other = train_voila(floor_data_dir, tmp_path / "b", config=config, **QUIET)["stages"]["distill"]
     assert other["stopped_early_at"] == 30
     state_b = load_checkpoint(tmp_path / "b" / "checkpoints" / "distill.pt", kind="stage")
     for key, value in state["networks"]["transition_generator"].items():
         assert torch.equal(value, state_b["networks"]["transition_generator"][key]), key
 
 
-def test_early_stopping_that_never_fires_changes_nothing(data_dir, tmp_path):
+def test_early_stopping_that_never_fires_changes_nothing(floor_data_dir, tmp_path):
     """The checks draw from their own stream: a run with them trains the same weights."""
     short = dataclasses.replace(TINY, distill_steps=25)
-    plain = train_voila(data_dir, tmp_path / "plain", config=short, **QUIET)
+    plain = train_voila(floor_data_dir, tmp_path / "plain", config=short, **QUIET)
     checked = dataclasses.replace(short, distill_patience=100, distill_check_every=10)
-    train_voila(data_dir, tmp_path / "checked", config=checked, **QUIET)
+    train_voila(floor_data_dir, tmp_path / "checked", config=checked, **QUIET)
     a = load_checkpoint(tmp_path / "plain" / "checkpoints" / "distill.pt", kind="stage")
     b = load_checkpoint(tmp_path / "checked" / "checkpoints" / "distill.pt", kind="stage")
     assert b["stopped_early"] is False and b["step"] == a["step"] == 25 and plain["learned_model"]

@@ -6,7 +6,6 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from torchrl_voila.data import collect_transitions
 from torchrl_voila.envs import LearnedPOMDPModel
 from torchrl_voila.envs.problems.floor_positioning import FloorPositioning
 from torchrl_voila.modules import LikelihoodModel
@@ -102,14 +101,6 @@ def test_state_keys_parse_and_stay_out_of_older_provenance():
     assert on["likelihood_state_keys"] == ["position"] and on_digest != digest
 
 
-@pytest.fixture(scope="module")
-def data_dir(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("data") / "floor"
-    collect_transitions("floor_positioning", 256, folder, envs_per_worker=8, frames_per_batch=128,
-                        progress=False, verbose=False)
-    return folder
-
-
 TINY = TrainingConfig(diffusion_steps=2, distill_steps=2, likelihood_steps=2, batch_size=32, likelihood_batch_size=16,
                       hidden_dim=16, num_layers=1, num_ode_steps=2, distill_noise_draws=1, checkpoint_every=2,
                       log_every=2, likelihood_ensemble=1)
@@ -122,19 +113,19 @@ def _trained_index(run):
     return model.likelihood.state_index, recorded
 
 
-def test_training_reads_the_problems_declared_keys_unless_told_otherwise(data_dir, tmp_path, monkeypatch):
-    train_voila(data_dir, tmp_path / "plain", config=TINY, **QUIET)
+def test_training_reads_the_problems_declared_keys_unless_told_otherwise(floor_data_dir, tmp_path, monkeypatch):
+    train_voila(floor_data_dir, tmp_path / "plain", config=TINY, **QUIET)
     assert _trained_index(tmp_path / "plain") == (None, [])  # nothing declared: every feature, as before
     monkeypatch.setattr(FloorPositioning, "likelihood_state_keys", ("position",), raising=False)
-    train_voila(data_dir, tmp_path / "declared", config=TINY, **QUIET)
+    train_voila(floor_data_dir, tmp_path / "declared", config=TINY, **QUIET)
     index, recorded = _trained_index(tmp_path / "declared")
     assert index.tolist() == [0, 1] and recorded == ["position"]
-    train_voila(data_dir, tmp_path / "all", config=TrainingConfig(**{**TINY.__dict__, "likelihood_state_keys": "all"}),
+    train_voila(floor_data_dir, tmp_path / "all", config=TrainingConfig(**{**TINY.__dict__, "likelihood_state_keys": "all"}),
                 **QUIET)
     assert _trained_index(tmp_path / "all") == (None, [])
     bad = TrainingConfig(**{**TINY.__dict__, "likelihood_state_keys": ("velocity",)})
     with pytest.raises(ValueError, match=r"likelihood_state_keys \['velocity'\] are not state leaves"):
-        train_voila(data_dir, tmp_path / "bad", config=bad, **QUIET)
+        train_voila(floor_data_dir, tmp_path / "bad", config=bad, **QUIET)
 
 
 def test_a_bounded_integer_leaf_is_read_one_hot():
@@ -161,12 +152,12 @@ def test_a_bounded_integer_leaf_is_read_one_hot():
         LikelihoodModel(6, 1, 3, state_features=[5], state_classes=[(5, 1, 5)])
 
 
-def test_a_problems_training_defaults_fill_only_the_fields_left_at_their_defaults(data_dir, tmp_path, monkeypatch):
+def test_a_problems_training_defaults_fill_only_the_fields_left_at_their_defaults(floor_data_dir, tmp_path, monkeypatch):
     monkeypatch.setattr(FloorPositioning, "training_defaults",
                         {"likelihood_hidden_dim": 24, "likelihood_steps": 3, "likelihood_form": "gaussian_shared",
                          "likelihood_nll_weight": 1.0, "likelihood_contrastive_weight": 0.0,
                          "likelihood_exponent": 0.1}, raising=False)
-    train_voila(data_dir, tmp_path / "declared", config=TINY, **QUIET)
+    train_voila(floor_data_dir, tmp_path / "declared", config=TINY, **QUIET)
     recorded = json.loads((tmp_path / "declared" / "config.json").read_text())["config"]
     # likelihood_steps=2 is TINY's own value, so it stays; the fields TINY leaves alone follow the problem
     assert (recorded["likelihood_hidden_dim"], recorded["likelihood_steps"], recorded["likelihood_form"]) == (
@@ -175,9 +166,9 @@ def test_a_problems_training_defaults_fill_only_the_fields_left_at_their_default
     assert model.likelihood.form == "gaussian_shared" and model.likelihood.net.cond_projection.out_features == 24
     assert model.likelihood_exponent == 0.1  # saved with the model
     off = TrainingConfig(**{**TINY.__dict__, "problem_defaults": False})
-    train_voila(data_dir, tmp_path / "off", config=off, **QUIET)
+    train_voila(floor_data_dir, tmp_path / "off", config=off, **QUIET)
     assert json.loads((tmp_path / "off" / "config.json").read_text())["config"]["likelihood_form"] == "joint"
     assert LearnedPOMDPModel.load(tmp_path / "off" / "learned_model.pt", FloorPositioning()).likelihood_exponent == 0.3
     monkeypatch.setattr(FloorPositioning, "training_defaults", {"likelihood_width": 8})
     with pytest.raises(ValueError, match=r"\['likelihood_width'\] are not TrainingConfig fields"):
-        train_voila(data_dir, tmp_path / "bad", config=TINY, **QUIET)
+        train_voila(floor_data_dir, tmp_path / "bad", config=TINY, **QUIET)
