@@ -10,7 +10,7 @@ from torchrl_voila.envs import LearnedPOMDPModel
 from torchrl_voila.envs.problems.floor_positioning import FloorPositioning
 from torchrl_voila.modules import LikelihoodModel
 from torchrl_voila.objectives import ContrastiveLikelihoodLoss
-from torchrl_voila.trainers.config import TrainingConfig, stage_config
+from torchrl_voila.trainers.config import TrainingConfig, stage_config, with_problem_defaults
 from torchrl_voila.trainers.training import train_voila
 
 from test_likelihood_negatives import _true_above_displaced
@@ -172,3 +172,20 @@ def test_a_problems_training_defaults_fill_only_the_fields_left_at_their_default
     monkeypatch.setattr(FloorPositioning, "training_defaults", {"likelihood_width": 8})
     with pytest.raises(ValueError, match=r"\['likelihood_width'\] are not TrainingConfig fields"):
         train_voila(floor_data_dir, tmp_path / "bad", config=TINY, **QUIET)
+
+
+def test_a_flag_given_on_the_command_line_is_kept_even_at_the_package_default():
+    from torchrl_voila.cli.main import build_parser
+    from torchrl_voila.cli.train import config_from_args
+
+    class Task:
+        training_defaults = {"likelihood_form": "gaussian_shared", "likelihood_steps": 12000}
+
+    args = build_parser().parse_args(["train", "--data", "d", "--out", "r", "--likelihood-form", "joint"])
+    config = config_from_args(args).validate()
+    assert config.explicit_fields == ("likelihood_form",)
+    out = with_problem_defaults(config, Task())
+    # the flag's value equals the package default, and still wins; the unset field takes the problem's
+    assert (out.likelihood_form, out.likelihood_steps) == ("joint", 12000)
+    with pytest.raises(ValueError, match="explicit_fields must name TrainingConfig fields"):
+        TrainingConfig(explicit_fields=("no_such_field",)).validate()

@@ -86,6 +86,9 @@ def config_from_args(args: argparse.Namespace):
         value = getattr(args, field, None)
         if value is not None:
             overrides[field] = value
+    # What the command line sets is chosen, even where it equals the package default: a
+    # problem's training_defaults must not replace it.
+    overrides["explicit_fields"] = tuple(sorted(overrides))
     return dataclasses.replace(config, **overrides)
 
 

@@ -147,6 +147,10 @@ class TrainingConfig:
     #: apply the problem's ``training_defaults`` (POMDPModel) to the fields this config leaves at
     #: their default values (False: the package's defaults for every problem)
     problem_defaults: bool = True
+    #: fields the caller chose on purpose: the problem's ``training_defaults`` never replace
+    #: them, even where the chosen value equals the package default (``voila train`` lists
+    #: every flag given on its command line here)
+    explicit_fields: tuple = ()
     #: state leaves the likelihood reads (a key names a leaf or its last part); None: the problem's
     #: declaration (``POMDPModel.likelihood_state_keys``, every leaf unless it declares some);
     #: ``()`` or ``"all"``: every leaf. Training records the keys it used.
@@ -213,6 +217,11 @@ class TrainingConfig:
         return int(getattr(self, f"{stage}_steps"))
 
     def validate(self) -> "TrainingConfig":
+        names = {f.name for f in dataclasses.fields(TrainingConfig)}
+        explicit = (self.explicit_fields,) if isinstance(self.explicit_fields, str) else tuple(self.explicit_fields)
+        if not set(explicit) <= names:
+            raise ValueError(f"explicit_fields must name TrainingConfig fields, got {sorted(set(explicit) - names)}")
+        self.explicit_fields = explicit
         channels = self.autoencoder_channels
         if isinstance(channels, str):  # a command line's "32,64,128"
             channels = [part for part in channels.replace(" ", "").split(",") if part]
@@ -297,8 +306,8 @@ class TrainingConfig:
 
 def with_problem_defaults(config: TrainingConfig, task_model) -> TrainingConfig:
     """``config`` with the problem's ``training_defaults`` (``{field: value}``) for every field it
-    leaves at the :class:`TrainingConfig` default (a field set to another value keeps it), unless
-    ``config.problem_defaults`` is False.
+    leaves at the :class:`TrainingConfig` default and does not name in ``explicit_fields`` (a
+    field set to another value keeps it), unless ``config.problem_defaults`` is False.
 
     Examples:
         >>> class Task:
@@ -307,6 +316,8 @@ def with_problem_defaults(config: TrainingConfig, task_model) -> TrainingConfig:
         >>> out.likelihood_steps, out.likelihood_form
         (50, 'gaussian_shared')
         >>> with_problem_defaults(TrainingConfig(problem_defaults=False), Task()).likelihood_form
+        'joint'
+        >>> with_problem_defaults(TrainingConfig(explicit_fields=("likelihood_form",)), Task()).likelihood_form
         'joint'
     """
     declared = dict(getattr(task_model, "training_defaults", None) or {})
@@ -317,7 +328,8 @@ def with_problem_defaults(config: TrainingConfig, task_model) -> TrainingConfig:
     if unknown:
         raise ValueError(f"{type(task_model).__name__}.training_defaults: {unknown} are not TrainingConfig fields")
     defaults = TrainingConfig().validate()
-    unset = {name: value for name, value in declared.items() if getattr(config, name) == getattr(defaults, name)}
+    unset = {name: value for name, value in declared.items()
+             if name not in config.explicit_fields and getattr(config, name) == getattr(defaults, name)}
     return dataclasses.replace(config, **unset).validate()
 
 
