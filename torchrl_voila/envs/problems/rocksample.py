@@ -44,6 +44,9 @@ HEURISTICS = ("exit", "tour")
 ILLEGAL_REWARD = -100.0
 GOOD_ROCK_REWARD = 10.0
 BAD_ROCK_REWARD = -10.0
+#: Commitment options (VOPP's ``belief_leaf``) are the ``2 ** k`` subsets of rocks, declared
+#: only up to this many rocks (the tree stores one sum per option and node).
+MAX_OPTION_ROCKS = 8
 
 #: Standard layouts (benchmarks.md section 3): size -> (start (x, y), rock cells (x, y)).
 STANDARD_LAYOUTS = {
@@ -147,6 +150,11 @@ class RockSample(POMDPModel):
         between = (rock_xy.unsqueeze(1) - rock_xy.unsqueeze(0)).abs().sum(-1, dtype=torch.int32)
         self._rock_to_rock_key = between * k + self._rock_ids
         self._no_rock_key = torch.tensor(2 * n * k + k, dtype=torch.int32, device=self.device)
+        #: ``2 ** k`` commitment options (rock subsets, :meth:`_leaf_option_values`) for
+        #: ``k <= MAX_OPTION_ROCKS``, else 0 (none declared).
+        self.num_leaf_options = 2**k if k <= MAX_OPTION_ROCKS else 0
+        if self.num_leaf_options:
+            self._option_rock_discount, self._option_exit_discount = self._option_tour_discounts()
 
         dev = self.device
         self.state_spec = Composite(
@@ -269,6 +277,67 @@ class RockSample(POMDPModel):
         ``"tour"``, which takes the rocks' states for granted (approximately: it is the greedy
         tour, so where the greedy order is far from the best one it can fall below)."""
         return "lower" if self.heuristic == "exit" else "upper"
+
+    def _option_tour_discounts(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per cell ``x * n + y`` and rock subset ``S`` (bit ``r`` of the option id: rock ``r``
+        is in ``S``): the discount at which the option's tour samples each rock
+        (``float32[n * n, 2 ** k, k]``, 0 for rocks outside ``S``) and at which it exits
+        (``float32[n * n, 2 ** k]``).
+
+        The tour walks (Manhattan) from the cell to the nearest unvisited rock of ``S`` (ties
+        by rock id), samples it, repeats until ``S`` is done, then walks east and exits: a
+        SAMPLE reached after ``t`` steps is discounted by ``gamma ** t``, as is the exit's
+        EAST step from ``x = n - 1``. Batched over every (cell, subset) pair; the loop runs
+        over the ``k`` picks only.
+        """
+        n, k, gamma, dev = self.n, self.k, self.discount, self.device
+        cells = torch.arange(n * n, device=dev)
+        subsets = torch.arange(2**k, device=dev)
+        in_subset = (subsets.unsqueeze(1) >> torch.arange(k, device=dev)) & 1 == 1  # [2^k, k]
+        position = torch.stack([cells // n, cells % n], -1).to(torch.int32)  # [n*n, 2]
+        distance = (self._rock_xy - position.unsqueeze(1)).abs().sum(-1, dtype=torch.int32)
+        key = (distance * k + self._rock_ids).unsqueeze(1).expand(-1, 2**k, -1).reshape(-1, k)
+        remaining = in_subset.expand(n * n, -1, -1).reshape(-1, k).clone()
+        rows = remaining.shape[0]
+        x = position[:, 0].float().repeat_interleave(2**k)
+        elapsed = torch.zeros(rows, device=dev)
+        rock_discount = torch.zeros(rows, k, device=dev)
+        for _ in range(k):
+            nearest_key = torch.where(remaining, key, self._no_rock_key).amin(-1)
+            has_rock = nearest_key < self._no_rock_key
+            nearest = torch.where(has_rock, nearest_key % k, 0).long()
+            arrival = elapsed + (nearest_key // k).float()
+            rock_discount[torch.arange(rows, device=dev), nearest] += torch.where(has_rock, gamma**arrival, 0.0)
+            elapsed = torch.where(has_rock, arrival + 1.0, elapsed)
+            x = torch.where(has_rock, self._rock_x[nearest], x)
+            remaining &= self._rock_ids != nearest.unsqueeze(1)
+            key = self._rock_to_rock_key[nearest]
+        exit_discount = gamma ** (elapsed + (n - 1) - x)
+        return rock_discount.reshape(n * n, 2**k, k), exit_discount.reshape(n * n, 2**k)
+
+    def _leaf_option_values(self, state):
+        """``[N, 2 ** k]``: option ``S`` (a rock subset, bit ``r`` = rock ``r``) walks a
+        nearest-neighbour tour through the rocks of ``S`` from the rover's cell, samples each
+        (+10 if the state has it good, -10 if bad, as an already sampled rock is), then walks
+        east and exits (+10); its discounted return on the state (tables of
+        :meth:`_option_tour_discounts`). A policy followable without information: on a
+        belief, option ``S``'s mean values the rocks of ``S`` at their probability of being
+        good, where the ``"tour"`` leaf samples each particle's own good rocks. ``S = {}``
+        is the exit leaf. Exited states: 0.
+
+        Examples:
+            >>> model = RockSample(7, 8)
+            >>> state = model.initial_belief(2)["state"]
+            >>> state["rocks"] = torch.tensor([[True] * 8, [False] * 8])
+            >>> values = model.leaf_option_values(state)
+            >>> values.shape, round(float(values[1, 0]), 4), round(float(values[1].max()), 4)
+            (torch.Size([2, 256]), 7.3509, 7.3509)
+        """
+        cell = state["position"][:, 0] * self.n + state["position"][:, 1]
+        sign = torch.where(state["rocks"], GOOD_ROCK_REWARD, BAD_ROCK_REWARD)  # [N, k]
+        rocks = torch.bmm(self._option_rock_discount[cell], sign.unsqueeze(-1)).squeeze(-1)
+        values = rocks + EXIT_REWARD * self._option_exit_discount[cell]
+        return torch.where(state["exited"].unsqueeze(-1), 0.0, values)
 
     def _leaf_value(self, state, depth, generator):
         """``heuristic="exit"``: walk east at once. ``"tour"``: greedy full-information tour
