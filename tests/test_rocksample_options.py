@@ -78,3 +78,23 @@ def test_best_option_on_a_state_is_at_least_the_exit_and_no_options_for_many_roc
     big = model.initial_belief(4000, generator=torch.Generator().manual_seed(1))["state"]
     assert int(model.leaf_option_values(big).mean(0).argmax()) == 0
     assert RockSample(11, 11).num_leaf_options == 0
+
+
+def test_vopp_with_belief_leaf_sums_the_options_of_each_node_arrivals():
+    # Moves are deterministic: every state reaching a depth-1 node stands on the same cell,
+    # (0, 3) or (1, 3) after EAST, so its exit option's mean is 10 * gamma ** 6 or ** 5.
+    from torchrl_voila.planners import plan
+    from torchrl_voila.planners.vopp.planner import default_config
+
+    model = RockSample(7, 8)
+    config = default_config(model).replace(num_iterations=3, num_simulations=200, time_budget=None,
+                                           belief_leaf=True)
+    belief = model.initial_belief(500, generator=torch.Generator().manual_seed(0))
+    _, _, tree = plan(model, belief, config, generator=torch.Generator().manual_seed(1), return_tree=True)
+    n = tree.num_nodes
+    assert tree.node_option_sum.shape[1] == 256
+    depth_one = (tree.node_depth[:n] == 1) & (tree.node_visits[:n] > 0)
+    assert int(depth_one.sum()) > 1
+    exit_mean = (tree.node_option_sum[:n, 0] / tree.node_visits[:n].clamp(min=1))[depth_one]
+    allowed = torch.tensor([10 * GAMMA**6, 10 * GAMMA**5], dtype=exit_mean.dtype)
+    assert ((exit_mean.unsqueeze(1) - allowed).abs().amin(1) < 1e-4).all()
