@@ -120,6 +120,23 @@ def test_widened_child_is_valued_on_every_state_of_its_edge_weighted_by_its_obse
     assert tree.node_value[0].item() == pytest.approx(q)
 
 
+def test_shrink_pulls_a_few_sample_commitment_value_towards_the_mean_over_options():
+    # The discrete child of test_discrete_child_is_worth_the_best_option_on_its_belief: option
+    # means 1.25 and -1.25 over n = 4 arrivals, mean over options 0. With n0 = 4 the weight
+    # is 4 / (4 + 4) = 1/2: C = 0 + 0.5 * (1.25 - 0) = 0.625; with n0 = 12: 0.25 * 1.25.
+    model = TwoFloors(discrete=True)
+    for shrink, expected in ((0.0, 1.25), (4.0, 0.625), (12.0, 0.3125)):
+        tree = empty_tree(1, 1, observation_base=1, num_leaf_options=2)
+        state = TensorDict({"floor": torch.tensor([0, 0, 0, 1])}, [4])
+        record = simulate(tree, model, state, torch.zeros(4, dtype=torch.long), 1, eta=1.0,
+                          generator=torch.Generator().manual_seed(0), belief_leaf=True)
+        backup_tree(tree, record.touched, eta=1.0, discount=DISCOUNT, belief_leaf=True, belief_leaf_shrink=shrink)
+        assert tree.node_value[1].item() == pytest.approx(expected)
+        assert tree.node_value[0].item() == pytest.approx(DISCOUNT * expected)
+    with pytest.raises(ValueError, match="belief_leaf_shrink"):
+        default_config(Tiger()).replace(belief_leaf_shrink=-1.0)
+
+
 def test_internal_node_passes_up_at_least_its_commitment_value():
     # Two levels on the discrete model: the depth-1 node is internal after the second
     # iteration; its backed-up value (reward 0 + gamma * 1.25) is below its commitment value

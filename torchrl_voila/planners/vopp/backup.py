@@ -54,7 +54,8 @@ LEAF_BOUNDS = ("none", "upper", "lower")
 
 
 def backup_nodes(tree: VOPPTree, nodes: torch.Tensor, *, eta: float, discount: float,
-                 value_backup: str = "soft", leaf_bound: str = "none", belief_leaf: bool = False) -> torch.Tensor:
+                 value_backup: str = "soft", leaf_bound: str = "none", belief_leaf: bool = False,
+                 belief_leaf_shrink: float = 0.0) -> torch.Tensor:
     """Back up the distinct ``nodes`` (their children's values must be current).
 
     Returns the value each node passes up to its parent: ``V(b)`` (eq. 3, ``"soft"``) or the
@@ -75,7 +76,8 @@ def backup_nodes(tree: VOPPTree, nodes: torch.Tensor, *, eta: float, discount: f
     ``belief_leaf`` (:mod:`~torchrl_voila.planners.vopp.belief_leaf`): a leaf node that
     simulations arrived at is valued by its commitment value ``C(b) = max_k mean V_k`` instead
     of the mean leaf value of the simulations that stopped there, and what any node passes up
-    is raised to at least ``C(b)`` (after ``leaf_bound``).
+    is raised to at least ``C(b)`` (after ``leaf_bound``); ``belief_leaf_shrink`` is
+    :func:`~torchrl_voila.planners.vopp.belief_leaf.commit_values`'s ``shrink``.
     """
     num = nodes.numel()
     num_actions = tree.num_actions
@@ -90,7 +92,7 @@ def backup_nodes(tree: VOPPTree, nodes: torch.Tensor, *, eta: float, discount: f
     has_leaf = leaf_count > 0
     leaf_mean = tree.node_leaf_value_sum.index_select(0, nodes) / leaf_count.clamp(min=1)
     if belief_leaf:
-        commit, known = commit_values(tree, nodes)
+        commit, known = commit_values(tree, nodes, belief_leaf_shrink)
         leaf_mean = torch.where(known, commit, leaf_mean)
     leaf_value = torch.where(has_leaf, leaf_mean, node_value)
 
@@ -166,7 +168,8 @@ def _apply_leaf_bound(tree: VOPPTree, nodes: torch.Tensor, passed_up: torch.Tens
 
 
 def backup_tree(tree: VOPPTree, touched: list[torch.Tensor], *, eta: float, discount: float,
-                value_backup: str = "soft", leaf_bound: str = "none", belief_leaf: bool = False) -> None:
+                value_backup: str = "soft", leaf_bound: str = "none", belief_leaf: bool = False,
+                belief_leaf_shrink: float = 0.0) -> None:
     """Back up ``touched[d]`` (distinct nodes of depth ``d``) from the deepest depth to the roots.
 
     After a node's value changes, its parent edge's ``sum_o N V`` moves by the difference of
@@ -191,7 +194,8 @@ def backup_tree(tree: VOPPTree, touched: list[torch.Tensor], *, eta: float, disc
         if nodes.numel() == 0:
             continue
         passed_up = backup_nodes(tree, nodes, eta=eta, discount=discount, value_backup=value_backup,
-                                 leaf_bound=leaf_bound, belief_leaf=belief_leaf)
+                                 leaf_bound=leaf_bound, belief_leaf=belief_leaf,
+                                 belief_leaf_shrink=belief_leaf_shrink)
         if depth > 0:
             contribution = tree.node_visits.index_select(0, nodes) * passed_up
             delta = contribution - tree.node_contribution.index_select(0, nodes)

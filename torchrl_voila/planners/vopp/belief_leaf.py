@@ -40,9 +40,15 @@ def _option_values(model, state, dtype) -> torch.Tensor:
     return model._leaf_option_values(state).to(dtype)
 
 
-def commit_values(tree: VOPPTree, nodes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def commit_values(tree: VOPPTree, nodes: torch.Tensor, shrink: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
     """``(C, known)`` for ``nodes``: ``C(b) = max_k node_option_sum[b, k] / node_visits[b]``
     and whether a simulation ever arrived at ``b`` (roots: never; ``C`` is 0 there).
+
+    ``shrink = n0 > 0`` corrects the upward bias of a maximum over few-sample means: each
+    option's mean ``m_k`` is shrunk towards the mean over the options ``m`` with weight
+    ``n / (n + n0)`` (``n = node_visits[b]``, the arrivals the estimates rest on), so
+    ``C(b) = m + n / (n + n0) * (max_k m_k - m)``: a node that few simulations reached is
+    valued as if its options were still indistinguishable, a well-sampled one by ``max_k m_k``.
 
     Examples:
         >>> from torchrl_voila.planners.vopp.tree import empty_tree
@@ -51,9 +57,15 @@ def commit_values(tree: VOPPTree, nodes: torch.Tensor) -> tuple[torch.Tensor, to
         >>> tree.node_option_sum[1] = torch.tensor([-2.0, 6.0], dtype=torch.float64)
         >>> commit_values(tree, torch.tensor([0, 1]))
         (tensor([0.0000, 1.5000], dtype=torch.float64), tensor([False,  True]))
+        >>> commit_values(tree, torch.tensor([1]), shrink=4.0)[0]  # 0.5 + 4 / 8 * (1.5 - 0.5)
+        tensor([1.], dtype=torch.float64)
     """
     visits = tree.node_visits.index_select(0, nodes)
-    best = tree.node_option_sum.index_select(0, nodes).amax(-1)
+    sums = tree.node_option_sum.index_select(0, nodes)
+    best = sums.amax(-1)
+    if shrink > 0:
+        average = sums.mean(-1)
+        best = average + visits / (visits + shrink) * (best - average)
     known = visits > 0
     return torch.where(known, best / visits.clamp(min=1), 0.0), known
 

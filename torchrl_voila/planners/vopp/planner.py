@@ -145,6 +145,11 @@ class VOPPConfig:
             simulations' leaf values, and pass up at least that. A model without options
             cannot take it. Costs one option evaluation per simulated step (with progressive
             widening, one likelihood per child and state of its edge in the level).
+        belief_leaf_shrink: ``n0 >= 0``; with ``belief_leaf``, each option's mean at a node
+            that ``n`` simulations reached is shrunk towards the mean over the options with
+            weight ``n / (n + n0)`` before the maximum (a maximum over few-sample means is
+            biased upwards); 0 (default): no correction
+            (:func:`~torchrl_voila.planners.vopp.belief_leaf.commit_values`).
         reuse_tree: :class:`VOPPPlanner` starts each call from the subtree of the last
             search under the executed action and the received observation
             (:mod:`~torchrl_voila.planners.vopp.reuse`), instead of a fresh tree.
@@ -177,6 +182,7 @@ class VOPPConfig:
     value_backup: str = "soft"
     leaf_bound: str = "none"
     belief_leaf: bool = False
+    belief_leaf_shrink: float = 0.0
     widening_k: float = 1.0
     widening_alpha: float = 0.5
     max_nodes: int = 1 << 22
@@ -213,6 +219,8 @@ class VOPPConfig:
             raise ValueError(f"leaf_bound must be one of {(*LEAF_BOUNDS, 'model')}, got {self.leaf_bound!r}")
         if not isinstance(self.belief_leaf, bool):
             raise ValueError(f"belief_leaf must be True or False, got {self.belief_leaf!r}")
+        if not self.belief_leaf_shrink >= 0:
+            raise ValueError(f"belief_leaf_shrink must be >= 0, got {self.belief_leaf_shrink!r}")
         if self.final_action not in FINAL_ACTIONS:
             raise ValueError(f"final_action must be one of {FINAL_ACTIONS}, got {self.final_action!r}")
         if not 0 <= self.root_uniform_share <= 1 or not 0 <= self.final_visit_floor <= 1:
@@ -510,7 +518,8 @@ def _plan(model, belief, config, generator, step_seconds=None, tree=None):
                           belief_leaf=config.belief_leaf)
         backup_start = time.perf_counter()
         backup_tree(tree, record.touched, eta=config.eta, discount=float(model.discount),
-                    value_backup=config.value_backup, leaf_bound=leaf_bound, belief_leaf=config.belief_leaf)
+                    value_backup=config.value_backup, leaf_bound=leaf_bound, belief_leaf=config.belief_leaf,
+                    belief_leaf_shrink=config.belief_leaf_shrink)
         # A NaN or infinite reward or leaf value reaches the roots' values in this backup: one
         # check per iteration instead of one per level.
         root_values = tree.node_value[:num_roots]
