@@ -180,7 +180,7 @@ class RSACConfig:
                              f"entropy) or None, got {self.target_entropy_final!r}")
         for name, on in (("lr_schedule", self.lr_schedule != "constant"),
                          ("target_entropy_final", self.target_entropy_final is not None)):
-            if on and (self.decay_frames is None or int(self.decay_frames * self.updates_per_frame) < 1):
+            if on and self.decay_updates < 1:  # 0 without decay_frames
                 raise ValueError(f"{name}={getattr(self, name)!r} needs decay_frames (transitions over which it "
                                  f"decays) with at least one update by then (decay_frames * updates_per_frame >= 1), "
                                  f"got {self.decay_frames!r}")
