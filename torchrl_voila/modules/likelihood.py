@@ -121,6 +121,7 @@ class LikelihoodModel(_Wrappable):
         self.register_buffer("state_index", None)  # None: not in the state_dict (older models load as before)
         self.register_buffer("class_features", None)
         classes = [tuple(int(v) for v in row) for row in (state_classes or ())]
+        self._class_rows = tuple(classes)  # the rows on the host: no device-to-host copy per forward
         if state_features is None:
             if classes:
                 raise ValueError("LikelihoodModel: state_classes needs state_features (the numeric features read)")
@@ -140,7 +141,7 @@ class LikelihoodModel(_Wrappable):
     def _state_classes_onehot(self, next_state: torch.Tensor) -> torch.Tensor:
         """The one-hot ``[..., sum(classes)]`` of the ``state_classes`` features (all zeros out of range)."""
         blocks = []
-        for index, low, count in self.class_features.tolist():  # a loop over leaves, not over states
+        for index, low, count in self._class_rows:  # a loop over leaves, not over states
             value = next_state[..., index : index + 1].round() - low
             blocks.append((value == torch.arange(count, device=value.device, dtype=value.dtype)).to(next_state.dtype))
         return torch.cat(blocks, -1)
