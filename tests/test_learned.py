@@ -60,6 +60,9 @@ def test_specs_and_task_knowledge_come_from_the_task():
     assert torch.equal(model.leaf_value(states), task.leaf_value(states))
     goal = TensorDict({"position": torch.tensor([[2.0, 0.25], [0.0, 0.25]])}, [2])
     assert model.is_success(goal).tolist() == [True, False]
+    # and its commitment options (VOPP's belief_leaf), so the learned model can plan with them
+    assert model.num_leaf_options == task.num_leaf_options == 2
+    assert torch.equal(model.leaf_option_values(states), task.leaf_option_values(states))
 
 
 def test_step_shapes_bounds_rewards_and_reproducibility():
@@ -394,10 +397,12 @@ def test_vopp_plans_with_the_learned_model():
 
     model = tiny_model()
     env = make("floor_positioning", seed=0)
-    policy = VOPPPlanner(model, time_budget=0.05, num_simulations=256, num_particles=256, seed=0)
-    rollout = env.rollout(2, policy=policy)  # continuous observations: VOPP's progressive widening
-    assert rollout["action"].shape == (2,)
-    assert bool(((rollout["action"] >= 0) & (rollout["action"] < 9)).all())
+    for belief_leaf in (False, True):  # True: the task's commitment options on learned states
+        policy = VOPPPlanner(model, time_budget=0.05, num_simulations=256, num_particles=256, seed=0,
+                             belief_leaf=belief_leaf)
+        rollout = env.rollout(2, policy=policy)  # continuous observations: VOPP's progressive widening
+        assert rollout["action"].shape == (2,)
+        assert bool(((rollout["action"] >= 0) & (rollout["action"] < 9)).all())
 
 
 def _benchmark_script(name: str = "learned_model_accuracy"):

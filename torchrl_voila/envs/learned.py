@@ -294,6 +294,14 @@ class LearnedPOMDPModel(LearnedInference, LearnedPersistence, POMDPModel):
             return "none"
         return self.task_model.leaf_value_bound
 
+    @property
+    def num_leaf_options(self) -> int:
+        """The task's commitment options (VOPP's ``belief_leaf``), valued on the learned states."""
+        return self.task_model.num_leaf_options
+
+    def _leaf_option_values(self, state):
+        return self.task_model._leaf_option_values(state)
+
     def _leaf_value(self, state, depth, generator):
         if type(self.task_model)._leaf_value is POMDPModel._leaf_value:
             # The task has no heuristic of its own: roll out on the learned dynamics.
