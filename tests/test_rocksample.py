@@ -270,11 +270,10 @@ def test_leaf_value_batch_shape_and_device_consistency():
     torch.testing.assert_close(value.reshape(-1), model.leaf_value(belief["state"].reshape(-1)))
 
 
-def test_leaf_value_lies_between_blind_east_and_the_mdp_value():
-    """The heuristic is a feasible full-information policy's return: >= walking east, <= MDP optimum."""
-    model = RockSample(4, 3, seed=2, heuristic="tour")
-    n, k, gamma = 4, 3, model.discount
-    # Every non-exited state: position x rock bits.
+def fully_observable_values(model):
+    """Every non-exited state of a small model and its value by value iteration on the fully
+    observable MDP (CHECKs are no-ops there, so moves and SAMPLE): ``(states, value float64)``."""
+    n, k, gamma = model.n, model.k, model.discount
     xs, ys, bits = torch.meshgrid(torch.arange(n), torch.arange(n), torch.arange(2**k), indexing="ij")
     xs, ys, bits = xs.reshape(-1), ys.reshape(-1), bits.reshape(-1)
     rocks = (bits.unsqueeze(1) >> torch.arange(k)) & 1 == 1
@@ -283,7 +282,6 @@ def test_leaf_value_lies_between_blind_east_and_the_mdp_value():
     index = lambda s: (s["position"][:, 0] * n + s["position"][:, 1]) * 2**k + (  # noqa: E731
         s["rocks"].long() << torch.arange(k)
     ).sum(-1)
-    # Value iteration on the fully observable MDP (CHECKs are no-ops there, so moves and SAMPLE).
     rewards, successors, exits = [], [], []
     for action in range(5):
         out = step(model, states, torch.full((num_states,), action))
@@ -299,12 +297,47 @@ def test_leaf_value_lies_between_blind_east_and_the_mdp_value():
         if converged:
             break
     assert converged
+    return states, value
+
+
+def test_leaf_value_lies_between_blind_east_and_the_mdp_value():
+    """The heuristic is a feasible full-information policy's return: >= walking east, <= MDP optimum."""
+    model = RockSample(4, 3, seed=2, heuristic="tour")
+    states, value = fully_observable_values(model)
     heuristic = model.leaf_value(states).double()
-    blind_east = 10.0 * gamma ** (n - 1 - xs.double())
+    blind_east = 10.0 * model.discount ** (model.n - 1 - states["position"][:, 0].double())
     assert (heuristic >= blind_east - 1e-5).all()
     assert (heuristic <= value + 1e-4).all()
     # Not vacuous: with good rocks around, the tour beats walking east somewhere.
     assert (heuristic > blind_east + 1.0).any()
+
+
+@pytest.mark.parametrize("size, seed", [((4, 3), 2), ((5, 5), 1), ((4, 6), 3)])
+def test_mdp_leaf_is_the_fully_observable_optimum(size, seed):
+    """``heuristic="mdp"`` equals value iteration on the fully observable MDP in every state,
+    and is above the greedy tour somewhere (the greedy order is not always the best one)."""
+    model = RockSample(*size, seed=seed, heuristic="mdp")
+    assert model.leaf_value_bound == "upper"
+    states, value = fully_observable_values(model)
+    torch.testing.assert_close(model.leaf_value(states).double(), value, atol=1e-4, rtol=0)
+    exited = states.clone().set("exited", torch.ones(states.shape[0], dtype=torch.bool))
+    assert (model.leaf_value(exited) == 0).all()
+    tour = RockSample(*size, seed=seed, heuristic="tour").leaf_value(states).double()
+    assert (tour <= value + 1e-4).all()
+    if size == (4, 6):
+        assert (value - tour).max() > 0.1
+
+
+def test_mdp_leaf_on_the_standard_layout():
+    model, tour = RockSample(7, 8, heuristic="mdp"), RockSample(7, 8, heuristic="tour")
+    gen = torch.Generator().manual_seed(0)
+    state = make_state(model, torch.randint(7, (500, 2), generator=gen), torch.rand(500, 8, generator=gen) < 0.5)
+    mdp, greedy = model.leaf_value(state), tour.leaf_value(state)
+    assert (mdp >= greedy - 1e-4).all() and (mdp > greedy + 0.5).any()
+    none_good = state.clone().set("rocks", torch.zeros(500, 8, dtype=torch.bool))
+    torch.testing.assert_close(model.leaf_value(none_good), 10.0 * 0.95 ** (6 - state["position"][:, 0].float()))
+    with pytest.raises(ValueError, match="k <= 12"):
+        RockSample(13, 13, heuristic="mdp")
 
 
 def test_exit_heuristic_is_walking_east():

@@ -20,6 +20,8 @@ layout is fixed for the model's lifetime and known to the planner, so it is a mo
 """
 from __future__ import annotations
 
+import math
+
 import torch
 from tensordict import TensorDict
 from torchrl.data import Binary, Categorical, Composite
@@ -39,8 +41,12 @@ EXIT_REWARD = 10.0
 #: VOPP's leaf bound (``leaf_value_bound``) the tour is the better leaf: 17.4 against 15.2 at
 #: 0.1 s/step over 50 episodes (docs/results.md). Without it, a leaf that takes the rocks'
 #: states for granted makes one more CHECK always look better than leaving (9.8, most
-#: episodes running the full 90 steps).
-HEURISTICS = ("exit", "tour")
+#: episodes running the full 90 steps). ``"mdp"`` is the exact full-information optimum (the
+#: tour's best order), a table lookup instead of the tour's loop over the rocks.
+HEURISTICS = ("exit", "tour", "mdp")
+#: ``heuristic="mdp"`` (the exact fully observable optimum, one table lookup) is built for at
+#: most this many rocks (its table holds ``n * n * 2 ** k`` values).
+MAX_MDP_ROCKS = 12
 ILLEGAL_REWARD = -100.0
 GOOD_ROCK_REWARD = 10.0
 BAD_ROCK_REWARD = -10.0
@@ -72,7 +78,9 @@ class RockSample(POMDPModel):
         max_episode_steps: truncation length (DESPOT ``sim_len`` 90).
         half_efficiency_distance: distance at which a CHECK is right with probability 0.75.
         heuristic: leaf value: ``"tour"`` (default: the greedy full-information tour of
-            :meth:`_leaf_value`) or ``"exit"`` (walk east at once, ``10 * gamma ** (n - 1 - x)``).
+            :meth:`_leaf_value`), ``"mdp"`` (the fully observable optimum, the best order of
+            the good rocks: one table lookup, :meth:`_mdp_values`; ``k <= 12``) or ``"exit"``
+            (walk east at once, ``10 * gamma ** (n - 1 - x)``).
         device: where the model's tensors live.
         seed: seed of the model's generator; for non-standard sizes also of the rock layout.
 
@@ -114,6 +122,9 @@ class RockSample(POMDPModel):
         )
         if heuristic not in HEURISTICS:
             raise ValueError(f"RockSample: heuristic must be one of {HEURISTICS}, got {heuristic!r}")
+        if heuristic == "mdp" and k > MAX_MDP_ROCKS:
+            raise ValueError(f"RockSample: heuristic='mdp' tabulates 2 ** k values per cell and is built for "
+                             f"k <= {MAX_MDP_ROCKS}, got k = {k}; use heuristic='tour'")
         self.heuristic = heuristic
         self.n, self.k = n, k
         self.discount = check_discount("RockSample", discount)
@@ -155,6 +166,9 @@ class RockSample(POMDPModel):
         self.num_leaf_options = 2**k if k <= MAX_OPTION_ROCKS else 0
         if self.num_leaf_options:
             self._option_rock_discount, self._option_exit_discount = self._option_tour_discounts()
+        if heuristic == "mdp":
+            self._rock_bits = 1 << torch.arange(k, device=self.device)
+            self._mdp_value = self._mdp_values().to(self.device)
 
         dev = self.device
         self.state_spec = Composite(
@@ -276,7 +290,7 @@ class RockSample(POMDPModel):
         """``"lower"`` for ``"exit"`` (a policy any belief can follow); ``"upper"`` for
         ``"tour"``, which takes the rocks' states for granted (approximately: it is the greedy
         tour, so where the greedy order is far from the best one it can fall below)."""
-        return "lower" if self.heuristic == "exit" else "upper"
+        return "lower" if self.heuristic == "exit" else "upper"  # "mdp": exactly the full-information optimum
 
     def _option_tour_discounts(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Per cell ``x * n + y`` and rock subset ``S`` (bit ``r`` of the option id: rock ``r``
@@ -315,6 +329,50 @@ class RockSample(POMDPModel):
         exit_discount = gamma ** (elapsed + (n - 1) - x)
         return rock_discount.reshape(n * n, 2**k, k), exit_discount.reshape(n * n, 2**k)
 
+    def _mdp_values(self) -> torch.Tensor:
+        """The fully observable optimum, ``float32[n * n, 2 ** k]``: the value of cell
+        ``x * n + y`` when the rocks of set ``G`` (bit ``r`` = rock ``r`` good) are good and
+        known, not exited.
+
+        With the rocks known, CHECKs are worthless and a bad rock is never sampled, so the
+        optimum visits some of the good rocks in some order (Manhattan walks), samples each
+        and walks east to exit: ``V(c, G) = max(10 gamma^(n-1-x_c), max_{i in G} gamma^d(c, i)
+        (10 + gamma V(rock i, G - i)))``. A dynamic programme over the sets by size (``k``
+        vectorised layers), then one layer for every cell.
+
+        Examples:
+            >>> model = RockSample(7, 8, heuristic="mdp")
+            >>> table = model._mdp_values()
+            >>> table.shape, round(float(table[0 * 7 + 3, 0]), 4)   # no good rock: walk east, 10 * 0.95 ** 6
+            (torch.Size([49, 256]), 7.3509)
+            >>> round(float(table[1 * 7 + 6, 1 << 7]), 4)   # on good rock 7 at (1, 6): sample, walk east
+            17.3509
+        """
+        n, k, gamma = self.n, self.k, self.discount
+        rock_xy = self.rock_positions.cpu().long()
+        sets = torch.arange(2**k)
+        members = (sets.unsqueeze(1) >> torch.arange(k)) & 1 == 1  # [2^k, k]
+        without = sets.unsqueeze(1) ^ (1 << torch.arange(k))  # [2^k, k]: G - i (for i in G)
+        size = members.sum(-1)
+
+        def best(distance, exit_value, after_rock):
+            # distance [M, k] to each rock, exit_value [M]; after_rock [2^k, k] = V(rock i, G - i).
+            via = gamma ** distance.double().unsqueeze(1) * (GOOD_ROCK_REWARD + gamma * after_rock)  # [M, 2^k, k]
+            via = torch.where(members, via, -math.inf).amax(-1)
+            return torch.maximum(via, exit_value.double().unsqueeze(1).expand_as(via))
+
+        rock_exit = EXIT_REWARD * gamma ** (n - 1 - rock_xy[:, 0]).double()
+        between = (rock_xy.unsqueeze(1) - rock_xy.unsqueeze(0)).abs().sum(-1)  # [k, k]
+        at_rock = rock_exit.unsqueeze(1).repeat(1, 2**k)  # V(rock j, G): size 0 is the exit
+        for layer in range(1, k + 1):  # V(rock j, G) for |G| = layer from the sets one smaller
+            after = at_rock.gather(1, without.T).T  # [G, i] = V(rock i, G - i)
+            at_rock = torch.where(size == layer, best(between, rock_exit, after), at_rock)
+        cells = torch.arange(n * n)
+        cell_xy = torch.stack([cells // n, cells % n], -1)
+        distance = (rock_xy.unsqueeze(0) - cell_xy.unsqueeze(1)).abs().sum(-1)  # [n*n, k]
+        after = at_rock.gather(1, without.T).T
+        return best(distance, EXIT_REWARD * gamma ** (n - 1 - cell_xy[:, 0]).double(), after).float()
+
     def _leaf_option_values(self, state):
         """``[N, 2 ** k]``: option ``S`` (a rock subset, bit ``r`` = rock ``r``) walks a
         nearest-neighbour tour through the rocks of ``S`` from the rover's cell, samples each
@@ -340,7 +398,8 @@ class RockSample(POMDPModel):
         return torch.where(state["exited"].unsqueeze(-1), 0.0, values)
 
     def _leaf_value(self, state, depth, generator):
-        """``heuristic="exit"``: walk east at once. ``"tour"``: greedy full-information tour
+        """``heuristic="exit"``: walk east at once. ``"mdp"``: the fully observable optimum
+        (DESPOT's "MDP" bound, :meth:`_mdp_values`). ``"tour"``: greedy full-information tour
         ("APPROX" in DESPOT), best truncation.
 
         In a particle the rock states are known, so the rover can follow this executable
@@ -358,6 +417,10 @@ class RockSample(POMDPModel):
         last = self.n - 1
         if self.heuristic == "exit":
             return torch.where(state["exited"], 0.0, EXIT_REWARD * gamma ** (last - state["position"][:, 0].float()))
+        if self.heuristic == "mdp":
+            cell = state["position"][:, 0] * self.n + state["position"][:, 1]
+            good = (state["rocks"].long() * self._rock_bits).sum(-1)
+            return torch.where(state["exited"], 0.0, self._mdp_value.view(-1)[cell * 2**k + good])
         position = state["position"].to(torch.int32)
         remaining = state["rocks"].clone()
         # Tie-break keys distance * k + rock id (unique per row, so the nearest rock is the same
