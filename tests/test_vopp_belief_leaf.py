@@ -66,7 +66,7 @@ class TwoFloors(POMDPModel):
         return OPTION_VALUES[state["floor"]]
 
 
-def _one_level(model, floors, belief_leaf=True):
+def _one_level(model, floors, belief_leaf=True, temperature=1.0):
     """One iteration of depth 1 from one root whose simulations start on ``floors``."""
     widening = not model.has_discrete_observations
     tree = empty_tree(1, 1, observation_base=1, observation_shape=(1,) if widening else None,
@@ -74,7 +74,7 @@ def _one_level(model, floors, belief_leaf=True):
     state = TensorDict({"floor": torch.tensor(floors)}, [len(floors)])
     sim_root = torch.zeros(len(floors), dtype=torch.long)
     record = simulate(tree, model, state, sim_root, 1, eta=1.0, generator=torch.Generator().manual_seed(0),
-                      belief_leaf=belief_leaf)
+                      belief_leaf=belief_leaf, widening_temperature=temperature)
     backup_tree(tree, record.touched, eta=1.0, discount=DISCOUNT, belief_leaf=belief_leaf)
     return tree
 
@@ -118,6 +118,41 @@ def test_widened_child_is_valued_on_every_state_of_its_edge_weighted_by_its_obse
     assert visits.sum().item() == 4
     q = DISCOUNT * sum(visits[i].item() * tree.node_value[c].item() for i, c in enumerate(children)) / 4
     assert tree.node_value[0].item() == pytest.approx(q)
+
+
+def test_widening_temperature_flattens_a_widened_child_belief():
+    # The test above with tau = 0.25: each state's weight is exp(-(o - floor)^2 / 2) ** 0.25,
+    # so the other floor's states weigh w = exp(-1/8) instead of exp(-1/2). Child of
+    # observation 0: option 0 is (3 * 2 - w) / (3 + w); child of observation 1: option 1,
+    # (4 - 9 * w) / (3 * w + 1), is now below option 0, (6 * w - 1) / (3 * w + 1).
+    model = TwoFloors()
+    tree = _one_level(model, [0, 1, 0, 0], temperature=0.25)
+    w = math.exp(-0.125)
+    expected = {0.0: (6 - w) / (3 + w), 1.0: (6 * w - 1) / (3 * w + 1)}
+    assert expected[1.0] > (4 - 9 * w) / (3 * w + 1)
+    for child in (1, 2):
+        observation = tree.node_observation[child, 0].item()
+        assert tree.node_value[child].item() == pytest.approx(expected[observation])
+    with pytest.raises(ValueError, match="widening_temperature"):
+        default_config(Tiger()).replace(widening_temperature=0.0)
+
+
+@pytest.mark.parametrize("temperature", [1.0, 0.25])
+def test_widening_temperature_flattens_the_resampling_within_a_child(temperature):
+    # 2,000 joiners of one child of observation 0, half on floor 0 (weight 1) and half on
+    # floor 1 (weight exp(-tau / 2)): a joiner goes on from a floor-0 state with probability
+    # 1 / (1 + exp(-tau / 2)): 0.622 at tau = 1, 0.531 at tau = 0.25 (standard error 0.011).
+    from torchrl_voila.planners.vopp.widening import resample_within_children
+
+    model, num = TwoFloors(), 2000
+    floors = torch.arange(num) % 2
+    state = TensorDict({"floor": floors}, [num])
+    source = resample_within_children(
+        model, torch.zeros(num, dtype=torch.long), state, torch.zeros(num, dtype=torch.long),
+        torch.zeros(num, 1), torch.zeros(num, dtype=torch.bool), torch.Generator().manual_seed(0),
+        temperature=temperature)
+    share = (floors[source] == 0).float().mean().item()
+    assert share == pytest.approx(1.0 / (1.0 + math.exp(-temperature / 2)), abs=0.035)
 
 
 def test_shrink_pulls_a_few_sample_commitment_value_towards_the_mean_over_options():

@@ -75,14 +75,15 @@ MAX_EDGE_MATES = 32
 
 
 def add_option_values(tree: VOPPTree, model, sim_child: torch.Tensor, next_state, *, edge=None, action=None,
-                      max_edge_mates: int = MAX_EDGE_MATES) -> None:
+                      max_edge_mates: int = MAX_EDGE_MATES, temperature: float = 1.0) -> None:
     """Add this level's belief estimates of the option values at the children ``sim_child``.
 
     ``sim_child[i]`` is the child that simulation ``i`` arrived at, with state ``next_state[i]``
     (flat). Under progressive widening ``edge[i]`` and ``action[i]`` are the edge and action it
     took; each touched child is then valued on all states of its edge, weighted by the
     likelihood of the child's observation (see the module docstring), or on its first
-    ``max_edge_mates`` of them.
+    ``max_edge_mates`` of them; ``temperature`` raises the likelihood to that power
+    (``VOPPConfig.widening_temperature``).
     """
     if sim_child.numel() == 0:
         return
@@ -113,6 +114,8 @@ def add_option_values(tree: VOPPTree, model, sim_child: torch.Tensor, next_state
     pair_state = take_rows(next_state, pair_sim)
     observation = tree.node_observation.index_select(0, children.index_select(0, pair_child))
     log_weight = model._observation_log_prob(pair_state, action.index_select(0, pair_sim), observation).to(dtype)
+    if temperature != 1.0:
+        log_weight = log_weight * temperature
     num = children.numel()
     weight = group_relative_weights(log_weight, pair_child, num)
     weighted = torch.zeros(num, values.shape[1], dtype=dtype, device=device)

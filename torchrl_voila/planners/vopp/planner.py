@@ -156,6 +156,15 @@ class VOPPConfig:
         widening_k, widening_alpha: progressive widening for continuous observations (models
             without ``observation_key``): an edge has at most ``max(1, k * N(b, a)**alpha)``
             observation children.
+        widening_temperature: ``tau`` in ``(0, 1]``: under progressive widening a child's
+            states (those its simulations go on from, and its belief estimate for
+            ``belief_leaf``) are weighted by ``p(o_child | s', a) ** tau`` instead of the
+            likelihood itself, a kernel ``1 / sqrt(tau)`` times as wide as the sensor's
+            noise. With a sharp sensor (FloorPositioning's 0.01) and a few dozen states per
+            edge, the likelihood puts all weight on the state nearest to the child's
+            observation, so an observation that cannot tell two states apart (the floors'
+            mirrored readings) still yields a child whose subtree plans for one known state.
+            1 (default): the likelihood.
         max_nodes, max_edges: tree caps; initial_nodes, initial_edges: first allocation.
         dtype: floating type of the tree statistics.
         num_threads: torch intra-op threads while planning on CPU (restored afterwards; None
@@ -185,6 +194,7 @@ class VOPPConfig:
     belief_leaf_shrink: float = 0.0
     widening_k: float = 1.0
     widening_alpha: float = 0.5
+    widening_temperature: float = 1.0
     max_nodes: int = 1 << 22
     max_edges: int = 1 << 22
     initial_nodes: int = 1 << 14
@@ -211,6 +221,8 @@ class VOPPConfig:
         if not self.widening_k > 0 or not 0 <= self.widening_alpha <= 1:
             raise ValueError(f"widening_k must be > 0 and widening_alpha in [0, 1], got {self.widening_k}, "
                              f"{self.widening_alpha}")
+        if not 0 < self.widening_temperature <= 1:
+            raise ValueError(f"widening_temperature must lie in (0, 1], got {self.widening_temperature!r}")
         if self.expansion not in EXPANSIONS:
             raise ValueError(f"expansion must be one of {EXPANSIONS}, got {self.expansion!r}")
         if self.value_backup not in VALUE_BACKUPS:
@@ -513,7 +525,8 @@ def _plan(model, belief, config, generator, step_seconds=None, tree=None):
         search_deadline = deadline - backup_seconds if deadline is not None else None
         record = simulate(tree, model, state, sim_root, depth, eta=config.eta, generator=generator,
                           single_expansion=config.expansion == "single", widening_k=config.widening_k,
-                          widening_alpha=config.widening_alpha, deadline=search_deadline, synchronize=synchronize,
+                          widening_alpha=config.widening_alpha, widening_temperature=config.widening_temperature,
+                          deadline=search_deadline, synchronize=synchronize,
                           root_actions=first_actions, leaf_bound=leaf_bound != "none",
                           belief_leaf=config.belief_leaf)
         backup_start = time.perf_counter()

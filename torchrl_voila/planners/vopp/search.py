@@ -281,6 +281,7 @@ def simulate(
     single_expansion: bool = True,
     widening_k: float = 1.0,
     widening_alpha: float = 0.5,
+    widening_temperature: float = 1.0,
     deadline: float | None = None,
     synchronize=None,
     root_actions: torch.Tensor | None = None,
@@ -293,8 +294,9 @@ def simulate(
     its root (batch row). With ``single_expansion`` a simulation ends at the first node it
     creates (evaluated by its leaf value, as in MCTS); without it, it goes on to ``depth``,
     creating a node at every level (the official VOPP). A tree with ``widening`` assigns
-    children by progressive widening (:mod:`~torchrl_voila.planners.vopp.widening`).
-    ``root_actions`` (one per simulation) replaces the first level's sampled actions
+    children by progressive widening (:mod:`~torchrl_voila.planners.vopp.widening`), its
+    children's states weighted by their observation's likelihood to the power
+    ``widening_temperature``. ``root_actions`` (one per simulation) replaces the first level's sampled actions
     (:func:`allocate_root_actions`). With ``leaf_bound`` every simulation that arrives at a
     node adds its leaf value to ``node_bound_sum`` (``VOPPConfig.leaf_bound``). With
     ``belief_leaf`` every level adds its arrivals' belief estimates of the model's commitment
@@ -408,11 +410,12 @@ def simulate(
             source = resample_within_children(
                 model, sim_child, arrived_state, arrived_action,
                 tree.node_observation.index_select(0, sim_child), created, generator,
+                temperature=widening_temperature,
             )
             child, inverse = torch.unique(sim_child, return_inverse=True)
             if belief_leaf:
                 add_option_values(tree, model, sim_child, arrived_state, edge=edge.index_select(0, rows),
-                                  action=arrived_action)
+                                  action=arrived_action, temperature=widening_temperature)
         elif belief_leaf:
             add_option_values(tree, model, sim_child, next_state if alive is None else take_rows(next_state, alive))
 

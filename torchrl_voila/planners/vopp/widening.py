@@ -135,16 +135,23 @@ def resample_within_children(
     child_observation: torch.Tensor,
     created: torch.Tensor,
     generator: torch.Generator,
+    temperature: float = 1.0,
 ) -> torch.Tensor:
     """Per simulation, the row of ``next_state`` it continues from at its child.
 
-    The states that arrived at a child are weighted by ``p(o_child | s', a)`` and resampled
-    within the child; a creator keeps its own state. Rows whose child's weights all vanish
-    are resampled uniformly. Returns ``int64`` row indices.
+    The states that arrived at a child are weighted by ``p(o_child | s', a) ** temperature``
+    and resampled within the child; a creator keeps its own state. Rows whose child's weights
+    all vanish are resampled uniformly. Returns ``int64`` row indices.
+
+    ``temperature < 1`` flattens the weights (``VOPPConfig.widening_temperature``): with a
+    sharp sensor a child's few arrivals are otherwise resampled onto the one nearest to its
+    observation, so its subtree plans for a single state.
     """
     device = child.device
     num = child.numel()
     log_weight = model._observation_log_prob(next_state, action, child_observation).to(torch.float64)
+    if temperature != 1.0:
+        log_weight = log_weight * temperature
     nodes, group = torch.unique(child, return_inverse=True)
     num_groups = nodes.numel()
     weight = group_relative_weights(log_weight, group, num_groups)
