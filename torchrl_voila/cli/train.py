@@ -43,6 +43,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         ("likelihood_nll_weight", float), ("likelihood_fourier_keys", str),
                         ("likelihood_contrastive_weight", float), ("likelihood_state_keys", str),
                         ("likelihood_hidden_dim", int), ("likelihood_exponent", float),
+                        ("likelihood_features", _on_off),
                         ("sampler_fourier_features", int),
                         ("sampler_fourier_scale", float), ("generator_hidden_dim", int), ("learning_rate", float),
                         ("lr_schedule", str), ("lr_final_fraction", float),
@@ -71,6 +72,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--logger", default="auto", choices=["auto", "csv", "tensorboard", "wandb", "mlflow", "none"],
                         help="TorchRL logger for the metrics (auto: CSV, plus TensorBoard when installed)")
     parser.add_argument("--no-progress", action="store_true", help="hide progress bars")
+
+
+def _on_off(text: str) -> bool:
+    """A yes/no flag's value: ``on``/``true``/``1`` or ``off``/``false``/``0``."""
+    words = {"on": True, "true": True, "1": True, "off": False, "false": False, "0": False}
+    if text.strip().lower() not in words:
+        raise argparse.ArgumentTypeError(f"expected on or off, got {text!r}")
+    return words[text.strip().lower()]
 
 
 def config_from_args(args: argparse.Namespace):

@@ -107,6 +107,10 @@ class LearnedPOMDPModel(LearnedInference, LearnedPersistence, POMDPModel):
             *repeating* the move eventually succeeds, and pushes into the wall for the rest
             of the episode; with ``tau = 0`` such a move fails every time from the same
             state. Use it for systems known to be (nearly) deterministic.
+        likelihood_features: the likelihood reads the task's derived features of ``s'``
+            (:meth:`~torchrl_voila.envs.POMDPModel.likelihood_features`, e.g. a camera's view
+            profile) after the state's encoding (default ``False``: the encoding alone); what
+            ``TrainingConfig.likelihood_features`` trained it with (saved with the model).
         device, seed: as for every model (default device: the task model's).
 
     Examples:
@@ -145,6 +149,7 @@ class LearnedPOMDPModel(LearnedInference, LearnedPersistence, POMDPModel):
         observation_check: float = 0.0,
         observation_check_penalty: float = 10.0,
         transition_temperature: float = 1.0,
+        likelihood_features: bool = False,
         device=None,
         seed: int | None = 0,
     ) -> None:
@@ -183,6 +188,12 @@ class LearnedPOMDPModel(LearnedInference, LearnedPersistence, POMDPModel):
         self.state_leaf_roles = dict(self.task_model.state_leaf_roles)
         self.state_bitmasks = dict(self.task_model.state_bitmasks)
         self.deterministic_dynamics = bool(self.task_model.deterministic_dynamics)
+        self.likelihood_feature_dim = int(self.task_model.likelihood_feature_dim)
+        #: the likelihood's input is the state's encoding followed by the task's likelihood features
+        self.uses_likelihood_features = bool(likelihood_features)
+        if self.uses_likelihood_features and not self.likelihood_feature_dim:
+            raise ValueError(f"LearnedPOMDPModel: likelihood_features=True, but {task_model.name} declares no "
+                             "likelihood features (likelihood_feature_dim = 0)")
         self._build_codecs()
         self.transition_generator = transition_generator.to(device).eval()
         #: ``f_T`` is a categorical head over the dynamic leaves' classes (not a generator of their encoding)
@@ -228,7 +239,8 @@ class LearnedPOMDPModel(LearnedInference, LearnedPersistence, POMDPModel):
         expected = {
             "transition_generator": ("sample_dim", self.target_codec.dim, "cond_dim", self.state_codec.dim),
             "observation_generator": ("sample_dim", self.observation_codec.dim, "cond_dim", self.state_codec.dim),
-            "likelihood": ("obs_dim", self.observation_codec.dim, "state_dim", self.state_codec.dim),
+            "likelihood": ("obs_dim", self.observation_codec.dim, "state_dim", self.state_codec.dim
+                           + (self.likelihood_feature_dim if self.uses_likelihood_features else 0)),
         }
         if self.categorical_transition:  # checked below, against the class layouts
             del expected["transition_generator"]
@@ -283,6 +295,9 @@ class LearnedPOMDPModel(LearnedInference, LearnedPersistence, POMDPModel):
 
     def reward_and_termination(self, state, action, next_state):
         return self.task_model.reward_and_termination(state, action, next_state)
+
+    def _likelihood_features(self, state):
+        return self.task_model._likelihood_features(state)
 
     def _is_success(self, state):
         return self.task_model._is_success(state)

@@ -44,13 +44,15 @@ class LearnedInference:
         its first layer once per row; any other is called on rows expanded to ``[B * P]``.
         """
         b, p = next_state.batch_size
-        state_vector = self.state_codec.encode(next_state.reshape(b * p)).reshape(b, p, -1)
+        flat = next_state.reshape(b * p)
+        state_vector = self.state_codec.encode(flat).reshape(b, p, -1)
+        likelihood_input = self._likelihood_input(flat, state_vector.reshape(b * p, -1)).reshape(b, p, -1)
         observation_vector = self.observation_codec.encode(observation)
         if hasattr(self.likelihood, "grouped_logits"):
-            logits = self.likelihood.grouped_logits(state_vector, action, observation_vector)
+            logits = self.likelihood.grouped_logits(likelihood_input, action, observation_vector)
         else:
             logits = self.likelihood(
-                state_vector.reshape(b * p, -1), action.reshape(b, 1).expand(b, p).reshape(b * p),
+                likelihood_input.reshape(b * p, -1), action.reshape(b, 1).expand(b, p).reshape(b * p),
                 observation_vector.unsqueeze(1).expand(b, p, -1).reshape(b * p, -1),
             ).reshape(b, p)
         log_w = self.likelihood_exponent * logits.float()
@@ -80,10 +82,20 @@ class LearnedInference:
         """
         state_vector = self.state_codec.encode(next_state)
         observation_vector = self.observation_codec.encode(observation)
-        log_w = self.likelihood_exponent * self.likelihood(state_vector, action, observation_vector).float()
+        likelihood_input = self._likelihood_input(next_state, state_vector)
+        log_w = self.likelihood_exponent * self.likelihood(likelihood_input, action, observation_vector).float()
         if self.observation_check > 0:
             log_w = log_w - self._observation_check_penalty(state_vector, action, observation_vector)
         return log_w
+
+    def _likelihood_input(self, next_state, state_vector: torch.Tensor) -> torch.Tensor:
+        """What the likelihood reads of flat states ``next_state`` ``[N]``: their encoding
+        ``state_vector`` ``[N, D]``, followed by the task's likelihood features where the model
+        was trained with them (``uses_likelihood_features``)."""
+        if not getattr(self, "uses_likelihood_features", False):
+            return state_vector
+        features = self.task_model.likelihood_features(next_state).to(state_vector.dtype)
+        return torch.cat([state_vector, features], -1)
 
     def _observation_check_penalty(self, state_vector, action, observation_vector) -> torch.Tensor:
         """``penalty * clamp(max_k |o_k - f_Z(s', a, 0)_k| / (tol * std_k) - 1, 0, 1)``, ``[N]``.

@@ -12,7 +12,9 @@ The file is a sealed checkpoint (:mod:`torchrl_voila.io.fileformat`) of kind
   can rebuild it;
 - ``"transition_residual"`` and every :data:`INFERENCE_OPTIONS` value;
 - ``"observation_model": "categorical"`` for a
-  :class:`~torchrl_voila.envs.LearnedDiscreteObservationModel` (absent: continuous).
+  :class:`~torchrl_voila.envs.LearnedDiscreteObservationModel` (absent: continuous);
+- ``"likelihood_features": True`` for a likelihood that reads the task's derived features
+  of ``s'`` after its encoding (absent: it reads the encoding alone).
 
 Older files lack newer entries and get the constructor's defaults (a file without
 ``"transition_dim"`` learned every state leaf). The persistence is a mixin of the model, as
@@ -51,6 +53,8 @@ NETWORK_PACKAGE = "torchrl_voila.modules"
 MODEL_KIND = "learned_model"
 #: the entry of a saved model that names its observation model (absent: continuous)
 OBSERVATION_MODEL_KEY = "observation_model"
+#: the entry of a saved model whose likelihood reads the task's likelihood features (absent: it does not)
+LIKELIHOOD_FEATURES_KEY = "likelihood_features"
 #: saved only when the model has it (image observations)
 _ENCODER = "observation_encoder"
 
@@ -156,6 +160,8 @@ class LearnedPersistence:
         }
         if self.saved_observation_model is not None:
             state[OBSERVATION_MODEL_KEY] = self.saved_observation_model
+        if getattr(self, "uses_likelihood_features", False):  # absent otherwise: older files stay alike
+            state[LIKELIHOOD_FEATURES_KEY] = True
         return state
 
     def save(self, path: str | os.PathLike) -> str:
@@ -235,6 +241,11 @@ class LearnedPersistence:
             if not isinstance(value, (int, float)):
                 raise CheckpointError(f"{path}: {name} must be a number, got {type(value).__name__}")
         options.update({name: value for name, value in inference_options.items() if value is not None})
+        if state.get(LIKELIHOOD_FEATURES_KEY, False) is not False:
+            if state[LIKELIHOOD_FEATURES_KEY] is not True:
+                raise CheckpointError(f"{path}: {LIKELIHOOD_FEATURES_KEY} must be true, got "
+                                      f"{state[LIKELIHOOD_FEATURES_KEY]!r}")
+            options[LIKELIHOOD_FEATURES_KEY] = True
         model = model_class._from_networks(task_model, networks, network_kwargs=kwargs, problem=problem,
                                            transition_residual=residual, **options, device=device, seed=seed)
         transition_dim = state.get("transition_dim", state["state_dim"])  # older files learned every leaf

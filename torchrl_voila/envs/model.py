@@ -98,6 +98,14 @@ class POMDPModel(PicklableGenerators, abc.ABC):
     #: not its velocities): a learned likelihood reads only these (``TrainingConfig.likelihood_state_keys``).
     #: Empty: every leaf.
     likelihood_state_keys: tuple = ()
+    #: Width of :meth:`likelihood_features`: features of a state that the problem computes from it
+    #: (a camera's view of the scene's geometry) and that a learned likelihood may read beside the
+    #: leaves (``TrainingConfig.likelihood_features``); never learned. 0: none declared.
+    likelihood_feature_dim: int = 0
+    #: Leaves of :attr:`likelihood_state_keys` that :meth:`likelihood_features` describe in the
+    #: sensor's own terms (a layout's id, whose walls the view profile shows): a likelihood that
+    #: reads the features and the declared keys leaves them out.
+    likelihood_features_replace: tuple = ()
     #: ``TrainingConfig`` values this problem's learned model trains with where the caller leaves
     #: a field at its default (``trainers.config.with_problem_defaults``; ``voila train
     #: --no-problem-defaults``: the package's defaults). Empty: the package's defaults.
@@ -338,6 +346,23 @@ class POMDPModel(PicklableGenerators, abc.ABC):
     def _derive_state(self, state: TensorDict, previous: TensorDict | None) -> TensorDict:
         derived = [key for key, role in self.state_leaf_roles.items() if role == "derived"]
         raise NotImplementedError(f"{self.name} declares derived state leaves {derived} but no _derive_state")
+
+    def likelihood_features(self, state: TensorDictBase) -> torch.Tensor:
+        """``float32[*B, likelihood_feature_dim]``: the problem's derived features of ``state`` (any
+        batch shape) that a learned likelihood reads beside the state's leaves.
+
+        A function of the state alone, computed the same way for the training data and for every
+        particle, so that what the network learns is a function of what the sensor can see (the
+        geometry in view) rather than of a layout's id, which cannot carry over to a layout the
+        data never held."""
+        if not self.likelihood_feature_dim:
+            raise NotImplementedError(f"{self.name} declares no likelihood features (likelihood_feature_dim = 0)")
+        batch = state.batch_size
+        out = self._likelihood_features(state.reshape(math.prod(batch)))
+        return out.reshape(*batch, self.likelihood_feature_dim)
+
+    def _likelihood_features(self, state: TensorDict) -> torch.Tensor:
+        raise NotImplementedError(f"{self.name} declares likelihood_feature_dim but no _likelihood_features")
 
     def is_success(self, state: TensorDictBase) -> torch.Tensor:
         """Whether reaching ``state`` as a terminal state counts as task success (``bool``).

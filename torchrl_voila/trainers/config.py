@@ -74,7 +74,7 @@ LOCAL_NEGATIVE_FIELDS = ("likelihood_local_negatives", "likelihood_local_shift",
 #: The likelihood's other options and their "off" values: recorded in its provenance only when set.
 LIKELIHOOD_OPTION_DEFAULTS = {"likelihood_form": "joint", "likelihood_fourier_keys": (), "likelihood_nll_weight": 0.0,
                               "likelihood_state_keys": (), "likelihood_contrastive_weight": 1.0,
-                              "likelihood_hidden_dim": None}
+                              "likelihood_hidden_dim": None, "likelihood_features": False}
 
 
 @dataclasses.dataclass
@@ -155,6 +155,10 @@ class TrainingConfig:
     #: declaration (``POMDPModel.likelihood_state_keys``, every leaf unless it declares some);
     #: ``()`` or ``"all"``: every leaf. Training records the keys it used.
     likelihood_state_keys: tuple | None = None
+    #: the likelihood also reads the problem's derived features of ``s'``
+    #: (``POMDPModel.likelihood_features``, e.g. a camera's view of the scene's geometry), appended
+    #: to the state's encoding; False: the leaves alone
+    likelihood_features: bool = False
     likelihood_local_shift: float = 0.5
     likelihood_local_turn: float = 0.35
     #: random Fourier features of the state that the denoisers and generators are conditioned
@@ -260,6 +264,11 @@ class TrainingConfig:
                 self.likelihood_contrastive_weight or self.likelihood_nll_weight or self.likelihood_local_negatives):
             raise ValueError(f"likelihood_contrastive_weight must be >= 0, and > 0 unless likelihood_nll_weight or "
                              f"likelihood_local_negatives is; got {self.likelihood_contrastive_weight}")
+        if not isinstance(self.likelihood_features, bool):
+            raise ValueError(f"likelihood_features must be True or False, got {self.likelihood_features!r}")
+        if self.likelihood_features and self.likelihood_local_negatives:
+            raise ValueError("likelihood_features and likelihood_local_negatives do not combine: a local negative "
+                             "moves the pose in the state's encoding and would keep the features of the unmoved pose")
         if int(self.likelihood_local_negatives) < 0:
             raise ValueError(f"likelihood_local_negatives must be >= 0, got {self.likelihood_local_negatives}")
         if not (self.likelihood_local_shift >= 0 and self.likelihood_local_turn >= 0):
@@ -453,11 +462,14 @@ def build_autoencoder(image_shape, config: TrainingConfig):
 
 def build_networks(state_dim: int, observation_dim: int, num_actions: int, config: TrainingConfig,
                    transition_dim: int | None = None, num_observation_keys: int | None = None,
-                   transition_classes=None, transition_input_classes=None, likelihood_state_inputs=None) -> dict:
+                   transition_classes=None, transition_input_classes=None, likelihood_state_inputs=None,
+                   likelihood_feature_dim: int = 0) -> dict:
     """``{name: (network, constructor kwargs)}`` of the five VOiLA networks (untrained).
 
     ``likelihood_state_inputs`` (``(state_features, state_classes)``; ``None``: every feature as
-    it is) is what the continuous likelihood reads (:class:`~torchrl_voila.modules.LikelihoodModel`).
+    it is) is what the continuous likelihood reads (:class:`~torchrl_voila.modules.LikelihoodModel`);
+    ``likelihood_feature_dim`` derived features of ``s'`` follow the state's encoding in its input
+    (``TrainingConfig.likelihood_features``).
 
     ``state_dim`` is the networks' state input, ``transition_dim`` the part of it the
     transition samples (the dynamic leaves; default: all of it). With ``num_observation_keys``
@@ -483,7 +495,7 @@ def build_networks(state_dim: int, observation_dim: int, num_actions: int, confi
         "observation_denoiser": (Denoiser, dict(sample_dim=observation_dim, **sampler)),
         "transition_generator": (Generator, dict(sample_dim=transition_dim, **student)),
         "observation_generator": (Generator, dict(sample_dim=observation_dim, **student)),
-        "likelihood": (LikelihoodModel, dict(state_dim=state_dim, obs_dim=observation_dim,
+        "likelihood": (LikelihoodModel, dict(state_dim=state_dim + int(likelihood_feature_dim), obs_dim=observation_dim,
                                              fourier_features=config.likelihood_fourier_features,
                                              fourier_scale=config.likelihood_fourier_scale)),
     }

@@ -129,6 +129,7 @@ def transition_tuples(
     *,
     residual: bool,
     classes: bool = False,
+    next_state_features: Callable[[TensorDictBase], torch.Tensor] | None = None,
     device: torch.device | str | None = None,
 ) -> LearningSet:
     """The VOiLA stages' learning set over raw transitions (TorchRL's ``"next"`` format).
@@ -143,7 +144,10 @@ def transition_tuples(
     the class indices ``int64 [N, E]`` of the dynamic leaves of ``s'`` and ``s``
     (:meth:`~torchrl_voila.data.SpecCodec.encode_classes`), and for a discrete ``state_codec``
     ``state_class_onehot``, every class of ``s`` one-hot (:meth:`~torchrl_voila.data.SpecCodec.encode_class_onehot`). A sampler reading ``"observation"`` finds it as
-    ``("next", "observation")``, encoded by ``observation_codec``.
+    ``("next", "observation")``, encoded by ``observation_codec``. With ``next_state_features``
+    (a function of the raw ``s'`` TensorDict to ``float[N, F]``, e.g. the problem's
+    :meth:`~torchrl_voila.envs.POMDPModel.likelihood_features`) ``next_state`` is the encoding
+    of ``s'`` followed by those ``F`` features: the likelihood stage's input.
 
     Examples:
         >>> from torchrl_voila.data import collect_transitions, load_transitions, state_codecs
@@ -173,6 +177,9 @@ def transition_tuples(
         tuples = flatten_transitions(batch, state_codec, observation_codec, target_codec=target_codec)
         target, now = tuples.pop("next_target"), tuples.pop("state_target")
         tuples["transition_target"] = target - now if residual else target
+        if next_state_features is not None:
+            extra = next_state_features(batch.get(("next", "state"))).to(tuples["next_state"].dtype)
+            tuples["next_state"] = torch.cat([tuples["next_state"], extra], -1)
         if with_ids:
             tuples["observation_key"] = batch.get(("next", "observation_key")).reshape(batch.batch_size).long()
         if classes:

@@ -292,8 +292,8 @@ def _train_locked(data_dir, run, manifest, stage, config, resume, progress, verb
     config = dataclasses.replace(config, observation_model="categorical" if categorical else "continuous")
     config = dataclasses.replace(config, transition_model=transition_model_for(task_model, config))  # likewise
     if config.likelihood_state_keys is None:  # likewise: the state leaves the problem declares its observation reads
-        declared = () if categorical else tuple(getattr(task_model, "likelihood_state_keys", ()))
-        config = dataclasses.replace(config, likelihood_state_keys=declared)
+        config = dataclasses.replace(config, likelihood_state_keys=declared_likelihood_keys(task_model, config,
+                                                                                             categorical))
     record = {
         "data_dir": str(data_dir.resolve()),
         "problem": manifest["problem"],
@@ -435,18 +435,24 @@ def _run_stages(data_dir, run, manifest, task_model, stage, config, resume, prog
     categorical_transition = config.transition_model == "categorical"
     data = transition_tuples(rows, state_codec, observation_codec, codecs.target,
                              residual=config.transition_residual, classes=categorical_transition, device=device)
+    feature_dim = _likelihood_feature_dim(task_model, config, num_keys)
+    # the likelihood stage's rows: s' encoded, then the problem's features of it (when it reads them)
+    likelihood_data = data if not feature_dim else transition_tuples(
+        rows, state_codec, observation_codec, codecs.target, residual=config.transition_residual,
+        classes=categorical_transition, next_state_features=task_model.likelihood_features, device=device)
     built = build_networks(state_codec.dim, observation_codec.dim, task_model.num_actions, config,
                            transition_dim=codecs.target.dim, num_observation_keys=num_keys,
                            transition_classes=codecs.target.class_layout() if categorical_transition else None,
                            transition_input_classes=codecs.input.class_layout() if (
                                categorical_transition and config.transition_input == "classes"
                                and codecs.input.is_discrete) else None,
-                           likelihood_state_inputs=_likelihood_state_inputs(state_codec, config.likelihood_state_keys)
-                           if config.likelihood_state_keys else None)
+                           likelihood_state_inputs=_likelihood_state_inputs(state_codec, config.likelihood_state_keys,
+                                                                            feature_dim)
+                           if config.likelihood_state_keys else None, likelihood_feature_dim=feature_dim)
     nets.update({name: net for name, (net, _) in built.items()})
     if config.likelihood_fourier_keys and hasattr(nets["likelihood"], "restrict_state_fourier"):
-        nets["likelihood"].restrict_state_fourier(_leaf_features(state_codec, config.likelihood_fourier_keys,
-                                                                 "likelihood_fourier_keys"))
+        flags = _leaf_features(state_codec, config.likelihood_fourier_keys, "likelihood_fourier_keys")
+        nets["likelihood"].restrict_state_fourier(torch.cat([flags, flags.new_zeros(feature_dim)]))  # not the features
     network_kwargs.update({name: kwargs for name, (_, kwargs) in built.items()})
     if num_keys is not None:
         for start in range(0, len(data), CHUNK_ROWS):
@@ -454,9 +460,31 @@ def _run_stages(data_dir, run, manifest, task_model, stage, config, resume, prog
             nets["likelihood"].set_vocabulary(chunk["observation_key"], chunk["observation"])
     del raw, observations
     for name in (name for name in stages if name != IMAGE_STAGE):
-        run_stage(name, data, nets)
+        run_stage(name, likelihood_data if name == "likelihood" else data, nets)
     return _finish(run, summary, summary_path, record, stages, nets, encoder, network_kwargs, task_model, manifest,
                    config, device, verbose)
+
+
+def declared_likelihood_keys(task_model, config: TrainingConfig, categorical: bool = False) -> tuple:
+    """The state leaves a likelihood of ``task_model`` reads when ``config`` leaves
+    ``likelihood_state_keys`` to the problem: its ``likelihood_state_keys`` (none for a categorical
+    observation model, which reads the whole state), less its ``likelihood_features_replace``
+    where ``config.likelihood_features`` puts those leaves' view in the input.
+
+    Examples:
+        >>> from torchrl_voila.envs import make_model
+        >>> task = make_model("legged_navigation", seed=0)
+        >>> declared_likelihood_keys(task, TrainingConfig(problem_defaults=False))
+        ('position', 'orientation', 'wall_config')
+        >>> declared_likelihood_keys(task, TrainingConfig(likelihood_features=True))
+        ('position', 'orientation')
+    """
+    if categorical:
+        return ()
+    declared = tuple(getattr(task_model, "likelihood_state_keys", ()))
+    if config.likelihood_features:  # the features stand in for some leaves (a layout's id)
+        declared = tuple(k for k in declared if k not in getattr(task_model, "likelihood_features_replace", ()))
+    return declared
 
 
 def _leaf_features(codec: SpecCodec, keys, option: str) -> torch.Tensor:
@@ -477,11 +505,26 @@ def _leaf_features(codec: SpecCodec, keys, option: str) -> torch.Tensor:
 LIKELIHOOD_ONEHOT_CLASSES = 64
 
 
-def _likelihood_state_inputs(codec: SpecCodec, keys) -> tuple[list, list]:
+def _likelihood_feature_dim(task_model, config: TrainingConfig, num_keys) -> int:
+    """How many derived features of ``s'`` the likelihood reads after the state's encoding
+    (``config.likelihood_features``: the problem's ``likelihood_feature_dim``; else 0)."""
+    if not config.likelihood_features:
+        return 0
+    dim = int(getattr(task_model, "likelihood_feature_dim", 0))
+    if dim < 1:
+        raise ValueError(f"likelihood_features: {task_model.name} declares no likelihood features "
+                         "(POMDPModel.likelihood_feature_dim is 0)")
+    if num_keys is not None:
+        raise ValueError("likelihood_features: the categorical observation model reads the state's encoding only")
+    return dim
+
+
+def _likelihood_state_inputs(codec: SpecCodec, keys, feature_dim: int = 0) -> tuple[list, list]:
     """``(state_features, state_classes)`` of :class:`~torchrl_voila.modules.LikelihoodModel` for the
     leaves ``keys``: a bounded integer leaf stored as a number (a configuration id) with at most
     :data:`LIKELIHOOD_ONEHOT_CLASSES` values is read one-hot, one ``(index, low, classes)`` row per
-    element; every other selected feature as it is."""
+    element; every other selected feature as it is; and the ``feature_dim`` derived features that
+    follow the encoding (``TrainingConfig.likelihood_features``), all of them."""
     selected = _leaf_features(codec, keys, "likelihood_state_keys")
     features, classes, start = [], [], 0
     for (_, leaf), (kind, _), size in zip(codec.leaves, codec.kinds, codec.sizes):
@@ -493,7 +536,7 @@ def _likelihood_state_inputs(codec: SpecCodec, keys) -> tuple[list, list]:
         else:
             features += [i for i in rows if selected[i]]
         start += size
-    return features, classes
+    return features + list(range(codec.dim, codec.dim + int(feature_dim))), classes
 
 
 def _observation_ids(task_model, observations: torch.Tensor) -> torch.Tensor:
@@ -537,6 +580,7 @@ def _finish(run, summary, summary_path, record, stages, nets, encoder, network_k
             transition_residual=config.transition_residual,
             # the problem's flag, recorded with the model: exact dynamics are drawn at omega = 0
             transition_temperature=0.0 if task_model.deterministic_dynamics else 1.0,
+            **({"likelihood_features": True} if config.likelihood_features else {}),
             **({} if config.likelihood_exponent is None else {"likelihood_exponent": config.likelihood_exponent}),
             device=device,
         )

@@ -47,6 +47,12 @@ Chosen values (defaults; see :class:`LeggedNavigation`'s arguments):
   ``likelihood_std = 12`` grey levels. That is wider than the pixel noise alone (4 / 4 = 1
   after averaging) on purpose: neighbouring particles see slightly shifted frames, and a
   likelihood as sharp as the noise would keep only the particle nearest the truth.
+* View profile (:meth:`LeggedNavigation.likelihood_features`, for a learned likelihood): 32
+  planar rays from the camera over its 90 degrees, one per image column, cast against the
+  scene's rectangles (obstacles, outer walls, the goal's markers, the state's walls); per ray
+  the inverse distance of what it meets, in the slot of that thing's colour class
+  (:data:`VIEW_CLASSES`). A function of the state that the camera's frame depends on, in the
+  camera's own terms, so an unseen wall layout is walls at distances the data have shown.
 """
 from __future__ import annotations
 
@@ -59,7 +65,7 @@ from tensordict import TensorDict
 from torchrl.data import Bounded
 
 from torchrl_voila.envs.mujoco.commands import CommandSet
-from torchrl_voila.envs.mujoco.geometry import disc_hits_rectangles, grid_cells, grid_index
+from torchrl_voila.envs.mujoco.geometry import cast_rays, disc_hits_rectangles, grid_cells, grid_index
 from torchrl_voila.envs.mujoco.problem import RobotProblem
 from torchrl_voila.envs.mujoco.scene import Box, box_rectangles, build_scene
 from torchrl_voila.envs.mujoco.sensors import Camera
@@ -95,6 +101,17 @@ _OUTER = (
     Box("outer_west", (-HALF_SIZE - 0.1, 0.0), (0.1, HALF_SIZE), 1.2, (0.5, 0.5, 0.55, 1)),
 )
 _WALL_RGBA = (0.75, 0.25, 0.2, 1.0)
+#: ground-plane centres of the three green spheres (radius 0.25 m, 0.8 m up) around the goal disc
+GOAL_MARKERS = tuple((GOAL_CENTRE[0] + 1.2 * math.cos(a), GOAL_CENTRE[1] + 1.2 * math.sin(a)) for a in (0.0, 2.1, 4.2))
+_GOAL_MARKER_RGBA = (0.1, 0.9, 0.2, 1.0)
+#: rays of the camera's view profile (:meth:`LeggedNavigation.likelihood_features`): one per image column
+VIEW_RAYS = 32
+#: what a ray can meet, told apart by colour as the camera tells them: the two walls, then each
+#: colour of the outer walls, the obstacles and the goal's markers
+VIEW_CLASSES = tuple(dict.fromkeys(
+    (_WALL_RGBA,) + tuple(box.rgba for box in _OUTER + OBSTACLES) + (_GOAL_MARKER_RGBA,)))
+#: a ray's feature is the inverse of its distance (the apparent size of what it meets), at most 1 / this (m)
+VIEW_NEAREST = 0.25
 GOAL_REWARD, COLLISION_REWARD, STEP_REWARD = 500.0, -500.0, -1.0
 COLLISION_MARGIN = 0.02
 NUM_BUMPS = 30
@@ -186,17 +203,24 @@ class LeggedNavigation(RobotProblem):
     exploration_kwargs = {"start_region": (-9.5, 9.5, -9.5, 9.5), "initial_yaw": None}
     #: The camera sees the robot's pose and the walls, not its velocities or joints.
     likelihood_state_keys = ("position", "orientation", "wall_config")
-    #: The learned likelihood: a gaussian of the frame's latent given the pose, fit by maximum
-    #: likelihood (a regression), Fourier features of the position only, on uniform minibatches.
-    #: On the localisation test it ranks the true pose first in 27 / 22 / 17 % of frames (walls
-    #: 1 / 2 / 3), where the package's default InfoNCE likelihood is flat (0 / 0 / 0 %). It is
-    #: sharper than the InfoNCE one the model's default tempering (0.3) suits: the filter keeps
-    #: the true walls and 0.26 m at 0.1 (docs/results.md, "The likelihood's localisation").
+    #: the camera's view profile (:meth:`likelihood_features`): per ray, the inverse distance in
+    #: the slot of what it meets
+    likelihood_feature_dim = VIEW_RAYS * len(VIEW_CLASSES)
+    #: the profile shows the walls: a likelihood reading it does not read the configuration's id
+    likelihood_features_replace = ("wall_config",)
+    #: The learned likelihood: a gaussian of the frame's latent given the pose and the camera's
+    #: view profile (:meth:`likelihood_features`, in place of the wall configuration's id), fit
+    #: by maximum likelihood (a regression), Fourier features of the position only, on uniform
+    #: minibatches. Trained on walls 1-2, the localisation test ranks the true pose first in
+    #: 50 / 52 / 57 / 53 / 42 % of frames of walls 1-5 (with the id instead of the profile:
+    #: 27 / 22 / 17 / 10 / 15 %), and the filter keeps the true walls in the unseen layouts
+    #: too. Tempered at 0.1: it is sharper than the InfoNCE likelihood the model's default
+    #: tempering (0.3) suits (docs/results.md, "The likelihood's localisation").
     training_defaults = {
         "likelihood_form": "gaussian_shared", "likelihood_nll_weight": 1.0, "likelihood_contrastive_weight": 0.0,
         "likelihood_hidden_dim": 256, "likelihood_batch_size": 256, "likelihood_cluster_size": 1,
         "likelihood_fourier_keys": ("position",), "likelihood_fourier_scale": 1.5, "likelihood_steps": 12000,
-        "likelihood_ensemble": 1, "likelihood_exponent": 0.1,
+        "likelihood_ensemble": 1, "likelihood_exponent": 0.1, "likelihood_features": True,
     }
 
     def __init__(
@@ -259,6 +283,7 @@ class LeggedNavigation(RobotProblem):
             walls[config] = torch.tensor([[WALL_X[0], ya, *WALL_HALF], [WALL_X[1], yb, *WALL_HALF]])
         self.wall_rectangles = walls.to(dev)
         self.goal_centre = torch.tensor(GOAL_CENTRE, device=dev)
+        self._build_view()
         self._mocap_ids = [int(self.mj_model.body(name).mocapid[0]) for name in ("wall_a", "wall_b")]
 
     # ------------------------------------------------------------------ scene
@@ -270,9 +295,9 @@ class LeggedNavigation(RobotProblem):
             f'<geom name="goal" type="cylinder" pos="{gx} {gy} 0.004" size="{GOAL_RADIUS} 0.004" '
             f'rgba=".2 .8 .3 1" contype="0" conaffinity="0"/>'
             + "".join(
-                f'<geom name="goal_marker_{i}" type="sphere" pos="{gx + 1.2 * math.cos(a):.3f} {gy + 1.2 * math.sin(a):.3f} 0.8" '
-                f'size="0.25" rgba=".1 .9 .2 1" contype="0" conaffinity="0"/>'
-                for i, a in enumerate((0.0, 2.1, 4.2))
+                f'<geom name="goal_marker_{i}" type="sphere" pos="{mx:.3f} {my:.3f} 0.8" '
+                f'size="0.25" rgba="{" ".join(f"{c:g}" for c in _GOAL_MARKER_RGBA)}" contype="0" conaffinity="0"/>'
+                for i, (mx, my) in enumerate(GOAL_MARKERS)
             )
         )
         return build_scene(
@@ -299,6 +324,53 @@ class LeggedNavigation(RobotProblem):
         walls = self.wall_rectangles[state["wall_config"]]
         static = self.static_rectangles.expand(walls.shape[0], *self.static_rectangles.shape)
         return torch.cat([static, walls], dim=1)
+
+    def _build_view(self) -> None:
+        """The constants of :meth:`likelihood_features`: the static rectangles a ray can meet (the
+        goal's markers as squares) with their classes, the rays' angles and the camera's place."""
+        dev = self.device
+        markers = torch.tensor([[x, y, 0.25, 0.25] for x, y in GOAL_MARKERS], device=dev)
+        self._view_rectangles = torch.cat([self.static_rectangles, markers])
+        colours = [box.rgba for box in OBSTACLES + _OUTER] + [_GOAL_MARKER_RGBA] * len(GOAL_MARKERS)
+        wall = VIEW_CLASSES.index(_WALL_RGBA)
+        # the classes of the static rectangles, then of the two walls (cast_rays' indices)
+        self._view_classes = torch.tensor([VIEW_CLASSES.index(c) for c in colours] + [wall, wall], device=dev)
+        # column c of the frame looks tan(fov/2) * (1 - 2 (c + 1/2) / W) to the left of the heading
+        half = math.tan(math.radians(self.robot.camera_fovy) / 2)
+        columns = (torch.arange(VIEW_RAYS, dtype=torch.float32) + 0.5) / VIEW_RAYS
+        self._view_angles = torch.atan(half * (1 - 2 * columns)).to(dev)
+        self._camera_ahead = float(self.mj_model.cam_pos[self.robot.camera_id][0])
+
+    def _likelihood_features(self, state):
+        """The camera's view profile ``float32[N, VIEW_RAYS * len(VIEW_CLASSES)]``: a planar ray per
+        image column, from the camera over its field of view, against the scene's rectangles
+        (obstacles, outer walls, the goal's markers, the state's two walls); per ray the inverse
+        distance ``1 / max(d, VIEW_NEAREST)`` of what it meets, in the slot of that thing's class
+        (:data:`VIEW_CLASSES`), 0 in the others.
+
+        Why: the frame is a function of what is in view and how far, so a likelihood that reads
+        this profile (not the wall configuration's id) sees an unseen layout's walls as walls it
+        has seen at other places (docs/results.md, "The likelihood's localisation").
+
+        Examples:
+            >>> model = LeggedNavigation(wall_config=1, seed=0)
+            >>> state = model.initial_belief(1)[0]["state"].unsqueeze(0)
+            >>> state["position"][:, :2] = torch.tensor([[-5.0, 5.0]])  # facing +x: wall A (x = -3) ahead
+            >>> profile = model.likelihood_features(state).reshape(VIEW_RAYS, len(VIEW_CLASSES))
+            >>> wall = VIEW_CLASSES.index(_WALL_RGBA)
+            >>> ahead = profile[VIEW_RAYS // 2, wall]  # the wall's face at x = -3.15, the camera at x = -4.58
+            >>> round(1 / float(ahead), 3)
+            1.43
+        """
+        xy, yaw = self.robot_xy_yaw(state)
+        camera = xy + self._camera_ahead * torch.stack([yaw.cos(), yaw.sin()], -1)
+        rectangles = torch.cat([self._view_rectangles.expand(xy.shape[0], -1, -1),
+                                self.wall_rectangles[state["wall_config"].reshape(-1)]], 1)
+        distance, index = cast_rays(camera, yaw.unsqueeze(-1) + self._view_angles, rectangles)
+        classes = self._view_classes[index.clamp(min=0)]
+        inverse = torch.where(index >= 0, 1.0 / distance.clamp(min=VIEW_NEAREST), torch.zeros_like(distance))
+        out = torch.zeros(*distance.shape, len(VIEW_CLASSES), device=distance.device)
+        return out.scatter_(-1, classes.unsqueeze(-1), inverse.unsqueeze(-1)).flatten(1)
 
     def goal_circles(self, state) -> torch.Tensor:
         """``float32[N, 1, 3]`` rows ``(x, y, radius)`` of the goal disc."""
