@@ -111,3 +111,31 @@ def test_env_specs_and_rollout():
     assert torch.allclose(state["orientation"][:, :3].norm(dim=-1), torch.ones(3))
     assert torch.allclose(yaw_to_6d(torch.atan2(state["orientation"][:, 1], state["orientation"][:, 0])),
                           state["orientation"], atol=1e-5)
+
+
+def test_the_learned_likelihood_reads_what_the_lidar_sees(model):
+    from torchrl_voila.data.codec import state_codecs
+    from torchrl_voila.trainers.training import _likelihood_state_inputs
+
+    leaves = set(model.state_spec.keys(include_nested=True, leaves_only=True))
+    assert set(TargetFinding.likelihood_state_keys) == {"position", "orientation", "box_positions", "target_position"}
+    assert set(TargetFinding.likelihood_state_keys) <= leaves
+    assert {"linear_velocity", "angular_velocity"} <= leaves - set(TargetFinding.likelihood_state_keys)
+    # the training code resolves them to the pose's 3 + 6, the boxes' 4 and the target's 2 features of the
+    # 21 (velocities 9..14 left out), all read as numbers (no bounded id among them)
+    features, classes = _likelihood_state_inputs(state_codecs(model).input, TargetFinding.likelihood_state_keys)
+    assert features == [*range(9), *range(15, 21)] and classes == []
+
+
+def test_training_defaults_validate_and_fill_only_the_unset_fields():
+    from torchrl_voila.trainers.config import TrainingConfig, with_problem_defaults
+
+    declared = TargetFinding.training_defaults
+    out = with_problem_defaults(TrainingConfig().validate(), TargetFinding)
+    assert {name: getattr(out, name) for name in declared} == declared
+    assert (out.likelihood_form, out.likelihood_contrastive_weight, out.likelihood_cluster_size) == ("gaussian_shared", 0.0, 1)
+    # a field the caller set keeps its value; the package's defaults with problem_defaults=False
+    kept = with_problem_defaults(TrainingConfig(likelihood_steps=50).validate(), TargetFinding)
+    assert (kept.likelihood_steps, kept.likelihood_form) == (50, "gaussian_shared")
+    assert with_problem_defaults(TrainingConfig(problem_defaults=False), TargetFinding).likelihood_form == "joint"
+

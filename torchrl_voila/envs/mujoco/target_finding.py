@@ -106,6 +106,20 @@ class TargetFinding(RobotProblem):
     oracle_max_clearance = 0.125
     #: Random-policy data start anywhere free in the room, facing anywhere.
     exploration_kwargs = {"start_region": (0.3, 4.6, 0.3, 3.3), "initial_yaw_range": (-math.pi, math.pi)}
+    #: The lidar sees the robot's pose, the boxes and the target, not the velocities.
+    likelihood_state_keys = ("position", "orientation", "box_positions", "target_position")
+    #: The learned likelihood: LeggedNavigation's recipe (a gaussian of the 36 ranges given the
+    #: state, fit by maximum likelihood, Fourier features of the position only, uniform
+    #: minibatches), at the model's default tempering (0.3). On the localisation test it ranks
+    #: the true pose first in 37 / 47 % of frames (task start / anywhere; the exact model 100 %),
+    #: the package's default InfoNCE likelihood in 19 / 14 % (docs/results.md, "TargetFinding's
+    #: likelihood and episodes").
+    training_defaults = {
+        "likelihood_form": "gaussian_shared", "likelihood_nll_weight": 1.0, "likelihood_contrastive_weight": 0.0,
+        "likelihood_hidden_dim": 256, "likelihood_batch_size": 256, "likelihood_cluster_size": 1,
+        "likelihood_fourier_keys": ("position",), "likelihood_fourier_scale": 1.5, "likelihood_steps": 12000,
+        "likelihood_ensemble": 1,
+    }
 
     def __init__(
         self,
