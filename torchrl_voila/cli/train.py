@@ -58,6 +58,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
         shown = ",".join(map(str, default)) if isinstance(default, tuple) else default  # channels: "32,64,128"
         if field == "likelihood_state_keys":
             shown = "the problem's declaration (all leaves unless it declares some); 'all': every leaf"
+        if field == "likelihood_features":
+            shown = ("off (on or off: the likelihood also reads the problem's derived features of the state; "
+                     "LeggedNavigation's training defaults turn it on)")
         parser.add_argument("--" + field.replace("_", "-"), type=kind, default=None, help=f"default {shown}")
     parser.add_argument("--no-problem-defaults", dest="problem_defaults", action="store_const", const=False,
                         default=None, help="train with the package's defaults even where the problem declares its "
