@@ -35,6 +35,8 @@ def test_a_ray_cast_meets_the_nearest_face_at_its_hand_computed_distance():
     assert torch.equal(shared[0], per_row[0]) and torch.equal(shared[1], per_row[1])
     none = cast_rays(origins, angles, rectangles[:0])
     assert torch.isinf(none[0]).all() and (none[1] == -1).all()
+    empty = cast_rays(origins[:0], angles[:0], rectangles)  # no rows (a planner may weigh none)
+    assert empty[0].shape == (0, 1) and empty[1].shape == (0, 1)
 
 
 @pytest.fixture(scope="module")
@@ -80,8 +82,9 @@ def test_the_view_profile_reads_only_the_pose_and_the_walls(legged):
     other = state.clone()
     other["wall_config"] = torch.full((64,), 5, dtype=torch.long)
     assert not torch.equal(legged.likelihood_features(other), before)
-    # a batch of any shape: the same rows
+    # a batch of any shape: the same rows; none at all
     assert torch.equal(legged.likelihood_features(state.reshape(8, 8)).reshape(64, -1), before)
+    assert legged.likelihood_features(state[:0]).shape == (0, legged.likelihood_feature_dim)
 
 
 def _tiny_model(task, features: bool):

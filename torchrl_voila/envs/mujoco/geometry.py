@@ -96,12 +96,12 @@ def cast_rays(origins: torch.Tensor, angles: torch.Tensor,
         rectangles = rectangles.unsqueeze(0)
     if not rectangles.shape[-2]:  # nothing to meet
         return origins.new_full(angles.shape, float("inf")), torch.full(angles.shape, -1, device=angles.device)
+    if origins.shape[0] <= RAY_BLOCK_ROWS:  # one block (no rows included: a planner may ask for none)
+        return _cast_block(origins, angles, rectangles)
     shared = rectangles.shape[0] == 1
     blocks = [_cast_block(origins[i : i + RAY_BLOCK_ROWS], angles[i : i + RAY_BLOCK_ROWS],
                           rectangles if shared else rectangles[i : i + RAY_BLOCK_ROWS])
               for i in range(0, origins.shape[0], RAY_BLOCK_ROWS)]  # blocks of rows, not a loop over rows
-    if len(blocks) == 1:
-        return blocks[0]
     return torch.cat([d for d, _ in blocks]), torch.cat([i for _, i in blocks])
 
 
