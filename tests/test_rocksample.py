@@ -218,8 +218,9 @@ def test_observation_key():
 
 
 # ---------------------------------------------------------------------- leaf heuristic
-def greedy_tour_value(model, position, rocks, exited):
-    """Scalar reference of the leaf heuristic: best truncation of the nearest-good-rock tour."""
+def greedy_tour_value(model, position, rocks, exited, check_steps=0):
+    """Scalar reference of the leaf heuristic: best truncation of the nearest-good-rock tour
+    (``check_steps`` more steps at each rock before its SAMPLE)."""
     if exited:
         return 0.0
     gamma, n = model.discount, model.n
@@ -230,7 +231,7 @@ def greedy_tour_value(model, position, rocks, exited):
     cells = model.rock_positions.tolist()
     while remaining:
         nearest = min(remaining, key=lambda i: (abs(cells[i][0] - x) + abs(cells[i][1] - y), i))
-        walk = abs(cells[nearest][0] - x) + abs(cells[nearest][1] - y)
+        walk = abs(cells[nearest][0] - x) + abs(cells[nearest][1] - y) + check_steps
         collected += 10.0 * gamma ** (elapsed + walk)
         elapsed += walk + 1
         x, y = cells[nearest]
@@ -260,6 +261,32 @@ def test_leaf_value_matches_scalar_reference(size):
     )
     torch.testing.assert_close(value, expected)
     assert value.shape == (num,) and value.dtype == torch.float32
+
+
+@pytest.mark.parametrize("check_steps", [1, 2])
+def test_tour_check_steps_delay_every_sample(check_steps):
+    model = RockSample(7, 8, heuristic="tour", tour_check_steps=check_steps)
+    gen = torch.Generator().manual_seed(4)
+    state = make_state(model, torch.randint(7, (300, 2), generator=gen), torch.rand(300, 8, generator=gen) < 0.5,
+                       torch.rand(300, generator=gen) < 0.1)
+    expected = torch.tensor([
+        greedy_tour_value(model, state["position"][i].tolist(), state["rocks"][i].tolist(), bool(state["exited"][i]),
+                          check_steps)
+        for i in range(300)
+    ])
+    value = model.leaf_value(state)
+    torch.testing.assert_close(value, expected)
+    full_information = RockSample(7, 8, heuristic="tour").leaf_value(state)
+    assert (value <= full_information + 1e-5).all() and (value < full_information - 0.5).any()
+    # From the start with rock 1 (at (0, 1), two steps away) the only good rock: sample it after
+    # 2 + check_steps steps, then walk 6 east from x = 0 (exit on step 2 + check_steps + 1 + 6).
+    start = make_state(model, [[0, 3]], [[False, True] + [False] * 6])
+    gamma = 0.95
+    walk_east = 10 * gamma**6
+    via_rock = 10 * gamma ** (2 + check_steps) + 10 * gamma ** (2 + check_steps + 7)
+    assert model.leaf_value(start).item() == pytest.approx(max(walk_east, via_rock), abs=1e-5)
+    with pytest.raises(ValueError, match="tour_check_steps"):
+        RockSample(7, 8, tour_check_steps=-1)
 
 
 def test_leaf_value_batch_shape_and_device_consistency():

@@ -81,6 +81,9 @@ class RockSample(POMDPModel):
             :meth:`_leaf_value`), ``"mdp"`` (the fully observable optimum, the best order of
             the good rocks: one table lookup, :meth:`_mdp_values`; ``k <= 12``) or ``"exit"``
             (walk east at once, ``10 * gamma ** (n - 1 - x)``).
+        tour_check_steps: with ``heuristic="tour"``, the tour spends this many more steps at
+            each rock before sampling it (the CHECKs a rover that does not know the rock would
+            make): a less optimistic leaf. Default 0: the full-information tour.
         device: where the model's tensors live.
         seed: seed of the model's generator; for non-standard sizes also of the rock layout.
 
@@ -111,6 +114,7 @@ class RockSample(POMDPModel):
         *,
         half_efficiency_distance: float = 20.0,
         heuristic: str = "tour",
+        tour_check_steps: int = 0,
         device="cpu",
         seed: int | None = 0,
     ) -> None:
@@ -126,6 +130,7 @@ class RockSample(POMDPModel):
             raise ValueError(f"RockSample: heuristic='mdp' tabulates 2 ** k values per cell and is built for "
                              f"k <= {MAX_MDP_ROCKS}, got k = {k}; use heuristic='tour'")
         self.heuristic = heuristic
+        self.tour_check_steps = check_number("RockSample", "tour_check_steps", tour_check_steps, low=0, integer=True)
         self.n, self.k = n, k
         self.discount = check_discount("RockSample", discount)
         self.max_episode_steps = check_number("RockSample", "max_episode_steps", max_episode_steps, low=1, integer=True)
@@ -437,8 +442,8 @@ class RockSample(POMDPModel):
             nearest_key = torch.where(remaining, key, self._no_rock_key).amin(-1)
             has_rock = nearest_key < self._no_rock_key
             nearest = torch.where(has_rock, nearest_key % k, 0).long()
-            walk = (nearest_key // k).float()
-            # Walk `walk` steps, then SAMPLE (+10) on step `elapsed + walk`.
+            walk = (nearest_key // k).float() + self.tour_check_steps
+            # Walk `walk` steps (and check), then SAMPLE (+10) on step `elapsed + walk`.
             collected = torch.where(has_rock, collected + GOOD_ROCK_REWARD * gamma ** (elapsed + walk), collected)
             elapsed = torch.where(has_rock, elapsed + walk + 1.0, elapsed)
             x = torch.where(has_rock, self._rock_x[nearest], x)
