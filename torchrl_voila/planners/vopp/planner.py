@@ -261,11 +261,16 @@ _DEVICE_SETTINGS = {
     # an upper bound; RockSample: a lower one for "exit", an upper one for "tour"); capping the
     # soft backup at Navigation's is what made its return rise with the budget. FloorPositioning:
     # the belief-level leaf (its full-information leaf valued an ambiguous belief as if the
-    # floor were known, so the search saw no value in looking at the stubs).
+    # floor were known, so the search saw no value in looking at the stubs). RockSample(7, 8):
+    # common particles at the root (the root policy's shares, no uniform part): +1.40 +- 0.97
+    # at 8 fixed iterations over seeds 0-49 (a suspect, not measured: under the tour leaf the
+    # CHECKs of a settled rock are all worth one step of waiting, and an argmax over their
+    # independent noisy estimates beats a move more often than one over shared particles).
     "cpu": {
         "default": dict(num_simulations=1000, num_particles=20_000, leaf_bound="model"),
         "FloorPositioning": dict(belief_leaf=True),
         "MARS": dict(num_simulations=4000),
+        "RockSample(7,8)": dict(common_particles=True),
         "Navigation": dict(num_simulations=12_000, depth_alpha=0.5, common_particles=True, root_uniform_share=1.0,
                            final_action="q"),
     },
