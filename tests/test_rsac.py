@@ -205,7 +205,9 @@ def test_policy_keeps_memory_across_calls_and_resets_at_is_init():
 
 
 @pytest.mark.parametrize("extra", [{}, {"lr_schedule": "cosine", "lr_final": 0.1, "decay_frames": 40,
-                                     "actor_ema": 0.9}], ids=["plain", "schedule_and_average"])
+                                     "actor_ema": 0.9},
+                                    {"updates_per_frame_final": 0.3, "batch_size_final": 32, "decay_frames": 40}],
+                         ids=["plain", "schedule_and_average", "update_ratio_and_batch_schedules"])
 def test_resume_reproduces_the_uninterrupted_run_bit_for_bit(tmp_path, extra):
     config = RSACConfig(**{**TINY.__dict__, "eval_every": 20, **extra})  # a checkpoint after every 20-frame batch
     straight = train_rsac("tiger", tmp_path / "straight", frames=60, problem_kwargs=TIGER10, config=config,
@@ -214,11 +216,11 @@ def test_resume_reproduces_the_uninterrupted_run_bit_for_bit(tmp_path, extra):
                verbose=False, logger="none")
     resumed = train_rsac("tiger", tmp_path / "split", frames=60, problem_kwargs=TIGER10, config=config,
                          progress=False, verbose=False, logger="none")
-    assert straight["updates"] == resumed["updates"] == 6
+    assert straight["updates"] == resumed["updates"] == (14 if "updates_per_frame_final" in extra else 6)
     a = torch.load(tmp_path / "straight" / "checkpoints" / "rsac.pt", weights_only=True)["state"]
     b = torch.load(tmp_path / "split" / "checkpoints" / "rsac.pt", weights_only=True)["state"]
-    parts = ("actor", "loss") + (("actor_average",) if extra else ())
-    if extra:
+    parts = ("actor", "loss") + (("actor_average",) if "actor_ema" in extra else ())
+    if "lr_schedule" in extra:
         assert a["lr_scheduler"] == b["lr_scheduler"] and a["lr_scheduler"]["last_epoch"] == 4  # 4 decay updates, then held
     for part in parts:
         assert a[part].keys() == b[part].keys()
@@ -255,6 +257,30 @@ def test_target_entropy_moves_to_its_final_value_then_holds(tmp_path):
     assert float(state["loss"]["target_entropy"]) == pytest.approx(0.05 * math.log(3), rel=1e-6)
 
 
+def test_update_ratio_and_batch_follow_their_schedules_then_hold(tmp_path, monkeypatch):
+    """0.1 -> 0.3 updates per frame and 4 -> 8 slices of 4 steps over 40 frames: 3, 5, 6 updates a 20-frame batch."""
+    sampled = []
+    sample = TensorDictReplayBuffer.sample
+
+    def spy(self, *args, **kwargs):
+        batch = sample(self, *args, **kwargs)
+        sampled.append(batch.numel())
+        return batch
+
+    monkeypatch.setattr(TensorDictReplayBuffer, "sample", spy)
+    config = RSACConfig(**{**TINY.__dict__, "updates_per_frame_final": 0.3, "batch_size_final": 32,
+                           "decay_frames": 40})
+    assert config.decay_updates == 8  # 0.1 * 40 + 0.2 * 40 / 2
+    summary = train_rsac("tiger", tmp_path, frames=60, problem_kwargs=TIGER10, config=config, progress=False,
+                         verbose=False, logger="none")
+    assert [e["updates"] for e in summary["evaluations"]] == [3, 8, 14]  # int(2 + 1), int(4 + 4), int(6 + 8)
+    # slices per update: 4 + 4 u / 8 rounded, 8 from the 8th update on (10-step episodes: whole 4-step slices)
+    assert sampled == [4 * n for n in (4, 4, 5, 6, 6, 6, 7, 8, 8, 8, 8, 8, 8, 8)]
+    plain = train_rsac("tiger", tmp_path / "plain", frames=60, problem_kwargs=TIGER10, config=TINY, progress=False,
+                       verbose=False, logger="none")
+    assert plain["updates"] == 6 and sampled[14:] == [16] * 6  # without the schedules: 0.1 per frame, 16 always
+
+
 def test_schedule_fields_are_checked():
     with pytest.raises(ValueError, match="target_entropy_final=0.05 needs decay_frames"):
         RSACConfig(target_entropy_final=0.05).validate()
@@ -268,6 +294,14 @@ def test_schedule_fields_are_checked():
         RSACConfig(lr_schedule="linear", decay_frames=100, lr_final=2.0).validate()
     with pytest.raises(ValueError, match="actor_ema must be a float in \\(0, 1\\)"):
         RSACConfig(actor_ema=1.0).validate()
+    with pytest.raises(ValueError, match="updates_per_frame_final=0.5 needs decay_frames"):
+        RSACConfig(updates_per_frame_final=0.5).validate()
+    with pytest.raises(ValueError, match="updates_per_frame_final must be a positive finite number"):
+        RSACConfig(updates_per_frame_final=0.0, decay_frames=100).validate()
+    with pytest.raises(ValueError, match="batch_size_final must be a positive multiple of slice_len=16"):
+        RSACConfig(batch_size_final=100, decay_frames=100).validate()
+    with pytest.raises(ValueError, match="batch_size_final=512 needs decay_frames"):
+        RSACConfig(batch_size_final=512).validate()
 
 
 def test_played_actor_is_the_polyak_average_of_the_live_one(tmp_path):

@@ -18,7 +18,7 @@ ARCHITECTURE_FIELDS = (
     "hidden_dim", "mlp_cells", "num_envs", "frames_per_batch", "slice_len", "burn_in", "batch_size", "buffer_size",
     "learning_rate", "updates_per_frame", "learning_starts", "tau", "target_entropy_weight", "alpha_init",
     "reward_scale", "loss_function", "grad_clip", "lr_schedule", "lr_final", "target_entropy_final", "decay_frames", "actor_ema",
-    "seed",
+    "updates_per_frame_final", "batch_size_final", "seed",
 )
 #: Named settings (:meth:`RSACConfig.preset`, ``voila train-rl --preset NAME``): what was found to
 #: learn each problem (docs/rl.md), with ``decay_frames`` the run length they were measured at.
@@ -91,6 +91,15 @@ class RSACConfig:
         decay_frames: transitions over which the schedules run (the updates due by then:
             ``int(decay_frames * updates_per_frame)``); needed by either. A run continued
             past it trains on at the final values.
+        updates_per_frame_final: where the update-to-data ratio goes over the first
+            ``decay_frames`` transitions: it moves linearly (per transition) from
+            ``updates_per_frame`` to this, then stays, so the updates due after ``F``
+            transitions are the integral of that ratio (:meth:`updates_due`). ``None``:
+            ``updates_per_frame`` throughout.
+        batch_size_final: where the batch goes over the first ``decay_frames`` transitions
+            (a multiple of ``slice_len``): its number of slices moves linearly (per update)
+            from ``batch_size // slice_len`` to ``batch_size_final // slice_len``, then stays
+            (:meth:`batch_size_at`). ``None``: ``batch_size`` throughout.
         actor_ema: decay of a Polyak (exponential moving) average of the actor's weights,
             updated after every gradient step (``torch.optim.swa_utils.AveragedModel``):
             the evaluations and the run's checkpointed actor (what ``voila bench --planner
@@ -124,6 +133,8 @@ class RSACConfig:
     target_entropy_final: float | None = None
     decay_frames: int | None = None
     actor_ema: float | None = None
+    updates_per_frame_final: float | None = None
+    batch_size_final: int | None = None
     eval_every: int = 10_000
     eval_episodes: int = 100
     seed: int = 0
@@ -178,8 +189,20 @@ class RSACConfig:
                                                       or not 0.0 < self.target_entropy_final <= 1.0):
             raise ValueError(f"target_entropy_final must be a number in (0, 1] (a fraction of the uniform policy's "
                              f"entropy) or None, got {self.target_entropy_final!r}")
+        if self.updates_per_frame_final is not None and (
+                not isinstance(self.updates_per_frame_final, (int, float)) or isinstance(self.updates_per_frame_final, bool)
+                or not 0.0 < self.updates_per_frame_final < math.inf):
+            raise ValueError(f"updates_per_frame_final must be a positive finite number or None, "
+                             f"got {self.updates_per_frame_final!r}")
+        if self.batch_size_final is not None and (
+                not isinstance(self.batch_size_final, int) or isinstance(self.batch_size_final, bool)
+                or self.batch_size_final < self.slice_len or self.batch_size_final % self.slice_len):
+            raise ValueError(f"batch_size_final must be a positive multiple of slice_len={self.slice_len} or None, "
+                             f"got {self.batch_size_final!r}")
         for name, on in (("lr_schedule", self.lr_schedule != "constant"),
-                         ("target_entropy_final", self.target_entropy_final is not None)):
+                         ("target_entropy_final", self.target_entropy_final is not None),
+                         ("updates_per_frame_final", self.updates_per_frame_final is not None),
+                         ("batch_size_final", self.batch_size_final is not None)):
             if on and self.decay_updates < 1:  # 0 without decay_frames
                 raise ValueError(f"{name}={getattr(self, name)!r} needs decay_frames (transitions over which it "
                                  f"decays) with at least one update by then (decay_frames * updates_per_frame >= 1), "
@@ -202,8 +225,47 @@ class RSACConfig:
         Examples:
             >>> RSACConfig(lr_schedule="linear", lr_final=0.1, decay_frames=12_800, updates_per_frame=0.25).decay_updates
             3200
+            >>> RSACConfig(decay_frames=16_000, updates_per_frame=0.25, updates_per_frame_final=0.5).decay_updates
+            6000
         """
-        return 0 if self.decay_frames is None else int(self.decay_frames * self.updates_per_frame)
+        return 0 if self.decay_frames is None else self._cumulative_updates(self.decay_frames)
+
+    def _cumulative_updates(self, frames: int) -> int:
+        """``int`` of the integral of the update-to-data ratio over the first ``frames`` transitions."""
+        if self.updates_per_frame_final is None:
+            return int(frames * self.updates_per_frame)
+        ramp = min(frames, self.decay_frames)
+        extra = (self.updates_per_frame_final - self.updates_per_frame) * (
+            ramp * ramp / (2 * self.decay_frames) + (frames - ramp))
+        return int(frames * self.updates_per_frame + extra)
+
+    def updates_due(self, frames: int) -> int:
+        """Gradient steps due once ``frames`` transitions are collected (none before ``learning_starts``).
+
+        Examples:
+            >>> config = RSACConfig(learning_starts=1600, updates_per_frame=0.25, decay_frames=16_000,
+            ...                     updates_per_frame_final=0.5)
+            >>> [config.updates_due(f) for f in (1000, 1600, 8000, 16_000, 20_000)]
+            [0, 420, 2500, 6000, 8000]
+            >>> RSACConfig(learning_starts=1600, updates_per_frame=0.25).updates_due(16_000)
+            4000
+        """
+        return self._cumulative_updates(frames) if frames >= self.learning_starts else 0
+
+    def batch_size_at(self, update: int) -> int:
+        """Trained transitions of the update numbered ``update`` (from 0): :attr:`batch_size_final`'s schedule.
+
+        Examples:
+            >>> config = RSACConfig(slice_len=20, batch_size=1280, batch_size_final=2560, decay_frames=16_000,
+            ...                     updates_per_frame=0.25)
+            >>> [config.batch_size_at(u) for u in (0, 2000, 4000, 9000)]
+            [1280, 1920, 2560, 2560]
+        """
+        if self.batch_size_final is None:
+            return self.batch_size
+        first, last = self.batch_size // self.slice_len, self.batch_size_final // self.slice_len
+        progress = min(1.0, update / self.decay_updates)
+        return self.slice_len * round(first + progress * (last - first))
 
     def target_entropy_weight_at(self, update: int) -> float:
         """The target entropy (a fraction of the uniform policy's) of the update numbered ``update`` (from 0).
@@ -233,6 +295,10 @@ class RSACConfig:
             384
         """
         return self.batch_size // self.slice_len * self.sampled_slice_len
+
+    def sampled_batch_size_at(self, update: int) -> int:
+        """Transitions sampled for the update numbered ``update``: :meth:`batch_size_at`'s slices, burn-in included."""
+        return self.batch_size_at(update) // self.slice_len * self.sampled_slice_len
 
     def architecture(self) -> dict:
         """The :data:`ARCHITECTURE_FIELDS` and their values."""

@@ -5,8 +5,9 @@ One iteration, repeated until ``frames`` transitions are collected:
 1. a :class:`~torchrl.collectors.Collector` plays ``config.num_envs`` envs with the actor
    (sampling), starting every batch with a reset, and the batch goes into a
    :class:`~torchrl.data.TensorDictReplayBuffer` of trajectories;
-2. ``updates_per_frame`` gradient steps per new transition: a
-   :class:`~torchrl.data.SliceSampler` batch of slices (``burn_in + slice_len`` steps each),
+2. ``updates_per_frame`` gradient steps per new transition (or the ratio of
+   ``updates_per_frame_final``'s schedule): a :class:`~torchrl.data.SliceSampler` batch of
+   slices (``burn_in + slice_len`` steps each; ``batch_size_final``'s schedule, when asked for),
    :class:`~torchrl.objectives.DiscreteSACLoss` in recurrent mode (:func:`torchrl_voila.rl.loss.slice_loss`), one Adam step, a ``SoftUpdate``,
    with the target entropy of ``config.target_entropy_final``'s schedule, then a step of the
    learning-rate schedule (``config.lr_schedule``) and of the actor's Polyak average
@@ -280,11 +281,11 @@ def _run(problem, run, frames, problem_kwargs, problem_record, model, config, st
             done_frames += batch.numel()
             buffer.extend(batch.exclude(*_RECOMPUTED).reshape(-1))
             metrics = {}
-            due = int(done_frames * config.updates_per_frame) - updates if done_frames >= config.learning_starts else 0
+            due = config.updates_due(done_frames) - updates  # updates_per_frame(_final)'s integral
             for _ in range(max(0, due)):
                 if config.target_entropy_final is not None:  # TorchRL's formula: -weight * log(1 / num_actions)
                     loss.target_entropy.fill_(config.target_entropy_weight_at(updates) * math.log(model.num_actions))
-                metrics = _update(loss, optimizer, target_updater, buffer, config, metrics)
+                metrics = _update(loss, optimizer, target_updater, buffer, config, metrics, updates)
                 if scheduler is not None and updates < config.decay_updates:
                     scheduler.step()
                 if average is not None:
@@ -334,11 +335,15 @@ def _run(problem, run, frames, problem_kwargs, problem_record, model, config, st
     return summary
 
 
-def _update(loss, optimizer, target_updater, buffer, config, metrics) -> dict:
+def _update(loss, optimizer, target_updater, buffer, config, metrics, update) -> dict:
     with warnings.catch_warnings():
         # slices of episodes shorter than slice_len make a shorter batch: expected, not news every step
         warnings.filterwarnings("ignore", message="SliceSampler returned a short flat batch")
-        batch = buffer.sample()
+        if config.batch_size_final is None:
+            batch = buffer.sample()
+        else:  # the schedule's batch, not the constructor's (which TorchRL would warn about once)
+            warnings.filterwarnings("ignore", message="Got conflicting batch_sizes")
+            batch = buffer.sample(batch_size=config.sampled_batch_size_at(update))
     out = slice_loss(loss, batch, config.sampled_slice_len, burn_in=config.burn_in)
     total = out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]
     if not torch.isfinite(total):
