@@ -139,3 +139,18 @@ def test_training_defaults_validate_and_fill_only_the_unset_fields():
     assert (kept.likelihood_steps, kept.likelihood_form) == (50, "gaussian_shared")
     assert with_problem_defaults(TrainingConfig(problem_defaults=False), TargetFinding).likelihood_form == "joint"
 
+
+def test_leaf_value_drives_the_route_to_the_states_target(model):
+    """The leaf is the return of driving around the boxes to the state's own target: near +100 by
+    it, higher beside the box than in front of it (the route's way round), lower facing away,
+    the side of the target the state holds is the one it heads for, and a footprint 3 cm from a
+    box loses most of the clearance penalty."""
+    value = lambda xy, yaw=0.0, **kw: model.leaf_value(placed(model, xy, yaw, **kw))  # noqa: E731
+    assert 88 < float(value([(4.3, 1.5)])) <= 100
+    front, beside = value([(2.6, 1.0), (3.0, 1.9)])  # the same straight distance to (4.0, 1.0) within 5 cm
+    assert float(beside) > float(front) + 3
+    assert float(value([(2.0, 1.8)])) > float(value([(2.0, 1.8)], math.pi)) + 5
+    lower, upper = (float(value([(2.6, 2.9)], target=target)) for target in ((4.0, 1.0), (4.0, 2.6)))
+    assert upper > lower + 5  # by box 1, the target behind it is the nearer
+    room, hugging = (float(v) for v in value([(2.8, 1.0), (2.97, 1.0)]))  # 0.2 m and 0.03 m from box 0
+    assert room - hugging > 0.7 * model.leaf_clearance_penalty

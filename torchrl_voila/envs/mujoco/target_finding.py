@@ -28,6 +28,9 @@ Chosen values (defaults; see :class:`TargetFinding`'s arguments):
   ``N(0, range_noise^2)`` (``range_noise = 0.03``), clipped to ``[0, max_range = 6.5]``.
 * Likelihood: independent Gaussians of ``likelihood_std`` (default: ``range_noise``, the
   exact noise model but for the clipping) around each particle's noise-free ranges.
+* Leaf value (planners): the return of driving the route around the obstacles and boxes to
+  the state's target, less a penalty within ``leaf_clearance`` of anything it could touch
+  (:meth:`TargetFinding._leaf_value`).
 """
 from __future__ import annotations
 
@@ -40,7 +43,7 @@ from tensordict import TensorDict
 from torchrl.data import Bounded, Unbounded
 
 from torchrl_voila.envs.mujoco.commands import CommandSet
-from torchrl_voila.envs.mujoco.geometry import disc_hits_rectangles
+from torchrl_voila.envs.mujoco.geometry import disc_hits_rectangles, grid_cells, grid_index, rectangle_distance
 from torchrl_voila.envs.mujoco.problem import RobotProblem
 from torchrl_voila.envs.mujoco.scene import Box, box_rectangles, build_scene
 from torchrl_voila.envs.mujoco.sensors import Lidar
@@ -285,3 +288,78 @@ class TargetFinding(RobotProblem):
 
     def _is_success(self, state):
         return self._reached(state)
+
+    # ------------------------------------------------------------------ leaf value
+    #: cell of the leaf value's distance grid (m): a decision moves the robot at most 0.25 m
+    leaf_cell: float = 0.1
+    #: the leaf's clearance (m): a state whose footprint comes closer than this to a wall, an
+    #: obstacle or one of its boxes loses up to ``leaf_clearance_penalty`` (quadratically in the
+    #: shortfall), so that routes keep room for the actuation noise and the belief's spread
+    leaf_clearance: float = 0.2
+    leaf_clearance_penalty: float = 50.0
+
+    def _goal_fields(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(distance, heading, targets)``: for a target behind box 0 and behind box 1, with both
+        boxes at the centres of their regions, the geodesic distance (m, ``float32[2, H, W]``)
+        from each cell centre to the target's reach disc over the cells the robot's disc fits
+        (``inf`` elsewhere), the heading of steepest descent of that distance, and the two
+        nominal targets ``float32[2, 2]``. Built once per model."""
+        cached = self.__dict__.get("_goal_field_cache")
+        if cached is not None and cached[0].device == self.device:
+            return cached
+        from torchrl_voila.envs.mujoco.oracle import distance_field
+
+        cell = self.leaf_cell
+        (rows, cols), centres = grid_cells(self.world_bounds, cell)
+        regions = torch.tensor(BOX_REGIONS)
+        boxes = torch.stack([regions[:, :2].mean(-1), regions[:, 2:].mean(-1)], -1)  # [2, 2] region centres
+        rectangles = torch.cat([self.static_rectangles.cpu(), torch.cat([boxes, torch.tensor(BOX_HALF).expand(2, 2)], -1)])
+        free = ~disc_hits_rectangles(centres, self.robot.radius, rectangles)
+        targets = boxes + torch.tensor([TARGET_OFFSET, 0.0])
+        goal = (centres.unsqueeze(0) - targets.unsqueeze(1)).norm(dim=-1) <= self.reach_radius  # [2, cells]
+        distance = distance_field(free.expand(2, -1).reshape(2, rows, cols), goal.reshape(2, rows, cols), cell)
+        finite = torch.where(torch.isfinite(distance), distance, distance[torch.isfinite(distance)].max() + cell)
+        d_row, d_col = torch.gradient(finite, dim=(1, 2))
+        cached = (distance.to(self.device), torch.atan2(-d_row, -d_col).to(self.device), targets.to(self.device))
+        object.__setattr__(self, "_goal_field_cache", cached)
+        return cached
+
+    def _leaf_value(self, state, depth, generator):
+        """The return of driving to the state's target at ``forward``'s speed, after turning to the route.
+
+        ``n = d / (v * dt) + |heading error| / (w * dt)`` decisions; the value is
+        ``-sum_{i<n} gamma^i + gamma^n * 100``. ``d`` is a lower bound of the route's length
+        around the obstacles and boxes: the larger of the straight distance to the reach disc
+        and the geodesic distance of the nominal scene (:meth:`_goal_fields`, the target's side
+        picked by the nearer nominal target) less how far the state's target lies from the
+        nominal one; the heading is the nominal route's. Less up to ``leaf_clearance_penalty``
+        where the footprint is within ``leaf_clearance`` of the state's walls, obstacles and
+        boxes. Full-information, so optimistic about the target's side; where a random rollout
+        of 10 decisions almost never reaches a target 3 m away, this ranks the ways to it
+        (docs/results.md, "TargetFinding's likelihood and episodes").
+
+        Examples:
+            >>> model = TargetFinding(seed=0)
+            >>> state = model.initial_belief(2)["state"]  # two task starts
+            >>> state["position"][1, :2] = state["target_position"][1] + torch.tensor([0.3, 0.3])  # beside it
+            >>> value = model.leaf_value(state)
+            >>> bool(60 < value[0] < 80 < value[1] <= 100)
+            True
+        """
+        distance, heading, nominal = self._goal_fields()
+        xy, yaw = self.robot_xy_yaw(state)
+        target = state["target_position"]
+        side = ((target - nominal[1]).norm(dim=-1) < (target - nominal[0]).norm(dim=-1)).long()
+        row, col, _ = grid_index(xy, self.world_bounds, self.leaf_cell, distance.shape[1:])
+        routed = distance[side, row, col] - (target - nominal[side]).norm(dim=-1)
+        straight = ((xy - target).norm(dim=-1) - self.reach_radius).clamp_min(0.0)
+        # off the nominal scene's free cells (a box elsewhere in the state): the straight distance
+        d = torch.where(torch.isfinite(routed), torch.maximum(routed, straight), straight)
+        turn = (torch.remainder(yaw - heading[side, row, col] + math.pi, 2 * math.pi) - math.pi).abs()
+        dt = self.commands.decision_time
+        n = d / (self.commands.forward_speed * dt) + turn / (self.commands.turn_rate * dt)
+        gamma = self.discount
+        value = -(1 - gamma ** n) / (1 - gamma) + gamma ** n * GOAL_REWARD
+        gap = rectangle_distance(xy, self.scene_rectangles(state)).min(-1).values - self.robot.radius
+        shortfall = ((self.leaf_clearance - gap) / self.leaf_clearance).clamp(0.0, 1.0)
+        return (value - self.leaf_clearance_penalty * shortfall.square()).float()
