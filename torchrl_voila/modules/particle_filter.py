@@ -18,6 +18,16 @@ the step: the model expected the episode to end there, so its best guess is that
 did not change (a learned model one step from a goal does this when its error puts every
 particle inside the goal while the real robot stops just short of it; taking the terminal
 particles instead would leave the planner a belief of finished episodes).
+
+A static leaf (``model.state_leaf_roles``: a map, a wall layout, rock positions) never changes
+under a step, so once resampling has dropped its true value no particle can return to it,
+however strongly the later observations support it. ``static_refresh=eps`` (default 0, off)
+gives the filter a share of model mismatch to recover from that: before each propagation,
+``round(eps * P)`` particles of every row, chosen at random, get their static leaves redrawn
+from ``model.initial_belief`` (their other leaves kept; derived leaves recomputed), and the
+observation then weighs them with the rest. It is the filter of a transition that, with
+probability ``eps``, redraws the static leaves from the prior; for a discrete static leaf the
+belief over it is a mixture with the prior, so no value the prior holds ever reaches zero.
 """
 from __future__ import annotations
 
@@ -83,6 +93,9 @@ class ParticleFilter(TensorDictModuleBase):
             (default; its propagated particles, uniformly weighted) or ``"prior"``
             (fresh draws from ``model.initial_belief``, needs the episode's task).
         rejuvenate: apply ``model.rejuvenate`` after resampling.
+        static_refresh: the share ``eps`` in ``[0, 1)`` of each row's particles whose static
+            leaves are redrawn from the initial belief before each propagation (see the module
+            docstring); 0 (default) leaves the filter unchanged, bitwise.
 
     Examples:
         >>> from torchrl_voila.envs.problems import Tiger
@@ -103,6 +116,7 @@ class ParticleFilter(TensorDictModuleBase):
         resampling: str = "systematic",
         depletion: str = "propagated",
         rejuvenate: bool = True,
+        static_refresh: float = 0.0,
         belief_key="belief",
         action_key="action",
         observation_key="observation",
@@ -113,7 +127,12 @@ class ParticleFilter(TensorDictModuleBase):
             raise ValueError(f"resampling must be one of {sorted(_RESAMPLERS)}, got {resampling!r}")
         if depletion not in ("propagated", "prior"):
             raise ValueError(f"depletion must be 'propagated' or 'prior', got {depletion!r}")
+        if not 0.0 <= static_refresh < 1.0:
+            raise ValueError(f"static_refresh must be in [0, 1), got {static_refresh!r}")
         self.model = model
+        self.static_refresh = float(static_refresh)
+        #: the state leaves that ``static_refresh`` redraws (``model.state_leaf_roles``)
+        self.static_keys = tuple(k for k, role in getattr(model, "state_leaf_roles", {}).items() if role == "static")
         self.resampling = resampling
         self.depletion = depletion
         self.apply_rejuvenation = rejuvenate
@@ -158,6 +177,8 @@ class ParticleFilter(TensorDictModuleBase):
         check_action(model, action, torch.Size([b]))
         check_observation(model, observation, torch.Size([b]))
         gen = model._gen(generator)
+        if self.static_refresh > 0 and self.static_keys:
+            belief = self.refresh_static(belief, task=task, generator=gen)
 
         proposal = model.propose(belief, action, observation, generator=gen)
         terminated = proposal["terminated"]
@@ -210,3 +231,42 @@ class ParticleFilter(TensorDictModuleBase):
             new_belief = model.rejuvenate(new_belief, action, observation, prior=belief, generator=gen,
                                           log_likelihood=log_likelihood)
         return new_belief, ess
+
+    def refresh_static(
+        self, belief: TensorDictBase, *, task: TensorDictBase | None = None, generator: torch.Generator | None = None
+    ) -> TensorDictBase:
+        """``belief`` (``[B, P]``) with the static leaves of ``round(static_refresh * P)`` particles
+        per row, chosen at random, redrawn from ``model.initial_belief`` (under ``task``, ``[B]``,
+        where given; otherwise each from a task of its own, ``model.sample_task``). Every other leaf is kept, derived leaves
+        are recomputed (``model.derive_state``); ``belief`` itself is not modified.
+
+        Examples:
+            >>> from torchrl_voila.envs.problems import Tiger
+            >>> pf = ParticleFilter(Tiger(seed=0), static_refresh=0.1)
+            >>> pf.static_keys      # Tiger's state has no static leaf: nothing to redraw
+            ()
+        """
+        b, p = belief.batch_size
+        k = int(round(self.static_refresh * p))
+        if k == 0 or not self.static_keys:
+            return belief
+        model = self.model
+        state = belief["state"]
+        order = torch.rand(b, p, generator=generator, device=state.device).argsort(-1)
+        chosen = order[:, :k]  # [B, k]: distinct particles per row
+        if task is None:  # the prior over tasks too, one task per redrawn particle
+            tasks = model.sample_task(b * k, generator=generator)
+            fresh = model.initial_belief(1, task=tasks, generator=generator)["state"].reshape(b, k)
+        else:
+            fresh = model.initial_belief(k, task=task, generator=generator)["state"].reshape(b, k)
+        rows = torch.arange(b, device=chosen.device).unsqueeze(1)
+        picked = state[rows, chosen]  # a copy
+        for key in self.static_keys:
+            picked.set(key, fresh.get(key).to(picked.get(key).dtype))
+        if "derived" in model.state_leaf_roles.values():
+            picked = model.derive_state(picked)
+        new_state = state.clone()
+        new_state[rows, chosen] = picked
+        out = belief.copy()
+        out.set("state", new_state)
+        return out
