@@ -117,3 +117,14 @@ def test_share_must_be_in_range():
         ParticleFilter(Tiger(seed=0), static_refresh=1.0)
     with pytest.raises(ValueError, match="static_refresh must be in"):
         ParticleFilter(Tiger(seed=0), static_refresh=-0.1)
+
+
+def test_the_share_defaults_to_the_models_own():
+    model = MARS(seed=0)
+    assert ParticleFilter(model).static_refresh == 0.0  # no model declares one: off
+    model.static_refresh = 0.05
+    assert ParticleFilter(model).static_refresh == 0.05
+    assert ParticleFilter(model, static_refresh=0.0).static_refresh == 0.0  # the caller's word wins
+    model.static_refresh = 2.0
+    with pytest.raises(ValueError, match="static_refresh must be in"):
+        ParticleFilter(model)

@@ -95,7 +95,9 @@ class ParticleFilter(TensorDictModuleBase):
         rejuvenate: apply ``model.rejuvenate`` after resampling.
         static_refresh: the share ``eps`` in ``[0, 1)`` of each row's particles whose static
             leaves are redrawn from the initial belief before each propagation (see the module
-            docstring); 0 (default) leaves the filter unchanged, bitwise.
+            docstring); 0 leaves the filter unchanged, bitwise. ``None`` (default): the model's
+            own ``static_refresh`` attribute where it declares one (so a filter a planner builds
+            with ``ParticleFilter(model)`` follows it), else 0.
 
     Examples:
         >>> from torchrl_voila.envs.problems import Tiger
@@ -116,7 +118,7 @@ class ParticleFilter(TensorDictModuleBase):
         resampling: str = "systematic",
         depletion: str = "propagated",
         rejuvenate: bool = True,
-        static_refresh: float = 0.0,
+        static_refresh: float | None = None,
         belief_key="belief",
         action_key="action",
         observation_key="observation",
@@ -127,6 +129,8 @@ class ParticleFilter(TensorDictModuleBase):
             raise ValueError(f"resampling must be one of {sorted(_RESAMPLERS)}, got {resampling!r}")
         if depletion not in ("propagated", "prior"):
             raise ValueError(f"depletion must be 'propagated' or 'prior', got {depletion!r}")
+        if static_refresh is None:
+            static_refresh = float(getattr(model, "static_refresh", 0.0))
         if not 0.0 <= static_refresh < 1.0:
             raise ValueError(f"static_refresh must be in [0, 1), got {static_refresh!r}")
         self.model = model
