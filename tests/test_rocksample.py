@@ -242,7 +242,7 @@ def greedy_tour_value(model, position, rocks, exited, check_steps=0):
 
 @pytest.mark.parametrize("size", [(7, 8), (11, 11), (5, 4)])
 def test_leaf_value_matches_scalar_reference(size):
-    model = RockSample(*size, seed=5, heuristic="tour")
+    model = RockSample(*size, seed=5, heuristic="tour", tour_check_steps=0)
     n_grid, k = size
     gen = torch.Generator().manual_seed(3)
     num = 300
@@ -276,7 +276,7 @@ def test_tour_check_steps_delay_every_sample(check_steps):
     ])
     value = model.leaf_value(state)
     torch.testing.assert_close(value, expected)
-    full_information = RockSample(7, 8, heuristic="tour").leaf_value(state)
+    full_information = RockSample(7, 8, heuristic="tour", tour_check_steps=0).leaf_value(state)
     assert (value <= full_information + 1e-5).all() and (value < full_information - 0.5).any()
     # From the start with rock 1 (at (0, 1), two steps away) the only good rock: sample it after
     # 2 + check_steps steps, then walk 6 east from x = 0 (exit on step 2 + check_steps + 1 + 6).
@@ -329,7 +329,7 @@ def fully_observable_values(model):
 
 def test_leaf_value_lies_between_blind_east_and_the_mdp_value():
     """The heuristic is a feasible full-information policy's return: >= walking east, <= MDP optimum."""
-    model = RockSample(4, 3, seed=2, heuristic="tour")
+    model = RockSample(4, 3, seed=2, heuristic="tour", tour_check_steps=0)
     states, value = fully_observable_values(model)
     heuristic = model.leaf_value(states).double()
     blind_east = 10.0 * model.discount ** (model.n - 1 - states["position"][:, 0].double())
@@ -349,14 +349,14 @@ def test_mdp_leaf_is_the_fully_observable_optimum(size, seed):
     torch.testing.assert_close(model.leaf_value(states).double(), value, atol=1e-4, rtol=0)
     exited = states.clone().set("exited", torch.ones(states.shape[0], dtype=torch.bool))
     assert (model.leaf_value(exited) == 0).all()
-    tour = RockSample(*size, seed=seed, heuristic="tour").leaf_value(states).double()
+    tour = RockSample(*size, seed=seed, heuristic="tour", tour_check_steps=0).leaf_value(states).double()
     assert (tour <= value + 1e-4).all()
     if size == (4, 6):
         assert (value - tour).max() > 0.1
 
 
 def test_mdp_leaf_on_the_standard_layout():
-    model, tour = RockSample(7, 8, heuristic="mdp"), RockSample(7, 8, heuristic="tour")
+    model, tour = RockSample(7, 8, heuristic="mdp"), RockSample(7, 8, heuristic="tour", tour_check_steps=0)
     gen = torch.Generator().manual_seed(0)
     state = make_state(model, torch.randint(7, (500, 2), generator=gen), torch.rand(500, 8, generator=gen) < 0.5)
     mdp, greedy = model.leaf_value(state), tour.leaf_value(state)
@@ -369,6 +369,7 @@ def test_mdp_leaf_on_the_standard_layout():
 
 def test_exit_heuristic_is_walking_east():
     assert RockSample(7, 8).heuristic == "tour" and RockSample(7, 8).leaf_value_bound == "upper"
+    assert RockSample(7, 8).tour_check_steps == 2
     model = RockSample(7, 8, seed=0, heuristic="exit")
     assert model.leaf_value_bound == "lower"
     gen = torch.Generator().manual_seed(0)

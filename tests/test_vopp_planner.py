@@ -91,7 +91,7 @@ def test_rocksample_value_descends_toward_the_optimum_with_more_iterations():
     # down toward it as the tree replaces the heuristic by planned information gathering.
     from torchrl_voila.envs import make_model
 
-    model = make_model("rocksample", n=7, k=8, seed=0, heuristic="tour")
+    model = make_model("rocksample", n=7, k=8, seed=0, heuristic="tour", tour_check_steps=0)
     belief = model.initial_belief(4000).unsqueeze(0)
     few = run(model, belief, num_iterations=5, num_simulations=1000)[1]["root_value"].item()
     more = run(model, belief, num_iterations=60, num_simulations=1000)[1]["root_value"].item()

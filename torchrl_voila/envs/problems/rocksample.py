@@ -42,7 +42,10 @@ EXIT_REWARD = 10.0
 #: 0.1 s/step over 50 episodes (docs/results.md). Without it, a leaf that takes the rocks'
 #: states for granted makes one more CHECK always look better than leaving (9.8, most
 #: episodes running the full 90 steps). ``"mdp"`` is the exact full-information optimum (the
-#: tour's best order), a table lookup instead of the tour's loop over the rocks.
+#: tour's best order), a table lookup instead of the tour's loop over the rocks. The tour
+#: spends ``tour_check_steps`` (default 2) more steps at each rock: with VOPP's common
+#: particles 20.55 against 18.79 with 0 at 8 iterations per step over seeds 0-49
+#: (docs/results.md 'RockSample(7, 8) toward 18 / 20').
 HEURISTICS = ("exit", "tour", "mdp")
 #: ``heuristic="mdp"`` (the exact fully observable optimum, one table lookup) is built for at
 #: most this many rocks (its table holds ``n * n * 2 ** k`` values).
@@ -83,7 +86,8 @@ class RockSample(POMDPModel):
             (walk east at once, ``10 * gamma ** (n - 1 - x)``).
         tour_check_steps: with ``heuristic="tour"``, the tour spends this many more steps at
             each rock before sampling it (the CHECKs a rover that does not know the rock would
-            make): a less optimistic leaf. Default 0: the full-information tour.
+            make): a less optimistic leaf. Default 2 (measured on RockSample(7, 8) with VOPP,
+            docs/results.md 'RockSample(7, 8) toward 18 / 20'); 0: the full-information tour.
         device: where the model's tensors live.
         seed: seed of the model's generator; for non-standard sizes also of the rock layout.
 
@@ -114,7 +118,7 @@ class RockSample(POMDPModel):
         *,
         half_efficiency_distance: float = 20.0,
         heuristic: str = "tour",
-        tour_check_steps: int = 0,
+        tour_check_steps: int = 2,
         device="cpu",
         seed: int | None = 0,
     ) -> None:
