@@ -241,14 +241,22 @@ class ParticleFilter(TensorDictModuleBase):
     ) -> TensorDictBase:
         """``belief`` (``[B, P]``) with the static leaves of ``round(static_refresh * P)`` particles
         per row, chosen at random, redrawn from ``model.initial_belief`` (under ``task``, ``[B]``,
-        where given; otherwise each from a task of its own, ``model.sample_task``). Every other leaf is kept, derived leaves
-        are recomputed (``model.derive_state``); ``belief`` itself is not modified.
+        where given; otherwise each from a task of its own, ``model.sample_task``). Every other
+        leaf is kept, derived leaves are recomputed (``model.derive_state``); ``belief`` itself
+        is not modified. A model with no static leaf, or a share below one particle, returns
+        ``belief`` as it is.
 
         Examples:
-            >>> from torchrl_voila.envs.problems import Tiger
-            >>> pf = ParticleFilter(Tiger(seed=0), static_refresh=0.1)
-            >>> pf.static_keys      # Tiger's state has no static leaf: nothing to redraw
-            ()
+            >>> from torchrl_voila.envs.problems import MARS
+            >>> model = MARS(seed=0)
+            >>> pf = ParticleFilter(model, static_refresh=0.1)
+            >>> pf.static_keys
+            ('rock_x', 'rock_y')
+            >>> belief = model.initial_belief(50, task=model.sample_task(2))     # [B=2, P=50]
+            >>> out = pf.refresh_static(belief, generator=torch.Generator().manual_seed(0))
+            >>> moved = (out["state", "rock_x"] != belief["state", "rock_x"]).any(-1)
+            >>> moved.sum(-1).tolist()      # 5 particles a row hold other tasks' rocks now
+            [5, 5]
         """
         b, p = belief.batch_size
         k = int(round(self.static_refresh * p))
