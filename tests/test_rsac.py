@@ -399,6 +399,10 @@ def test_cli_preset_gives_the_tiger_settings_and_flags_override_them():
     config = config_from_args(args)
     assert config == RSACConfig.preset("tiger", seed=2, target_entropy_final=0.1)
     assert (config.slice_len, config.lr_schedule, config.decay_frames) == (20, "linear", 16_000)
+    late = config_from_args(parser.parse_args(["--problem", "tiger", "--frames", "16000", "--out", "r", "--preset",
+                                               "tiger", "--updates-per-frame-final", "0.5",
+                                               "--batch-size-final", "2560"]))
+    assert late == RSACConfig.preset("tiger", updates_per_frame_final=0.5, batch_size_final=2560)
     with pytest.raises(ValueError, match="unknown recurrent-SAC preset 'cartpole'; known: tiger"):
         RSACConfig.preset("cartpole")
 

@@ -25,7 +25,7 @@ _FIELDS = (("hidden_dim", int), ("mlp_cells", int), ("num_envs", int), ("frames_
            ("burn_in", int), ("batch_size", int), ("buffer_size", int), ("learning_rate", float), ("updates_per_frame", float),
            ("learning_starts", int), ("tau", float), ("target_entropy_weight", float), ("alpha_init", float),
            ("reward_scale", float), ("lr_schedule", str), ("lr_final", float), ("target_entropy_final", float),
-           ("decay_frames", int),
+           ("decay_frames", int), ("updates_per_frame_final", float), ("batch_size_final", int),
            ("actor_ema", float), ("eval_every", int), ("eval_episodes", int), ("seed", int))
 
 
