@@ -448,7 +448,7 @@ class LeggedNavigation(RobotProblem):
         cached = self.__dict__.get("_goal_field_cache")
         if cached is not None and cached[0].device == self.device:
             return cached
-        from torchrl_voila.envs.mujoco.oracle import distance_field
+        from torchrl_voila.envs.mujoco.oracle import route_field
 
         x_lo, x_hi, y_lo, y_hi = self.world_bounds
         cell = self.leaf_cell
@@ -461,10 +461,7 @@ class LeggedNavigation(RobotProblem):
                                 self.wall_rectangles.cpu()[configs]], 1)
         free = torch.stack([inside & ~disc_hits_rectangles(centres, radius, rectangles[k]) for k in range(5)])
         goal = ((centres - torch.tensor(GOAL_CENTRE)).norm(dim=-1) <= GOAL_RADIUS).expand(5, -1)
-        distance = distance_field(free.reshape(5, rows, cols), goal.reshape(5, rows, cols), cell)
-        finite = torch.where(torch.isfinite(distance), distance, distance[torch.isfinite(distance)].max() + cell)
-        d_row, d_col = torch.gradient(finite, dim=(1, 2))
-        heading = torch.atan2(-d_row, -d_col)
+        distance, heading = route_field(free.reshape(5, rows, cols), goal.reshape(5, rows, cols), cell)
         pad = lambda t: torch.cat([t[:1], t]).to(self.device)  # noqa: E731 - index = configuration
         cached = (pad(distance), pad(heading))
         object.__setattr__(self, "_goal_field_cache", cached)
@@ -486,9 +483,5 @@ class LeggedNavigation(RobotProblem):
         row, col, _ = grid_index(xy, self.world_bounds, self.leaf_cell, distance.shape[1:])
         config = state["wall_config"].reshape(-1).long()
         d = distance[config, row, col]
-        turn = (torch.remainder(yaw - heading[config, row, col] + math.pi, 2 * math.pi) - math.pi).abs()
-        dt = self.commands.decision_time
-        n = d / (self.commands.forward_speed * dt) + turn / (self.commands.turn_rate * dt)
-        gamma = self.discount
-        value = -(1 - gamma ** n) / (1 - gamma) + gamma ** n * GOAL_REWARD
+        value = self.route_return(d, yaw, heading[config, row, col], GOAL_REWARD)
         return torch.where(torch.isfinite(d), value, torch.full_like(value, COLLISION_REWARD)).float()

@@ -101,6 +101,26 @@ def distance_field(free: torch.Tensor, goal: torch.Tensor, cell: float, cost: to
     return dist
 
 
+
+def route_field(free: torch.Tensor, goal: torch.Tensor, cell: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(distance, heading)``, ``float32[N, H, W]`` each: :func:`distance_field`'s geodesic
+    distance (m) to the ``goal`` cells over the ``free`` ones, and the heading (rad, world frame)
+    of its steepest descent, i.e. the direction that follows the route (cells without a path
+    count as one cell beyond the farthest reachable one, so the heading leads back onto it).
+
+    Examples:
+        >>> free = torch.ones(1, 2, 3, dtype=torch.bool)
+        >>> goal = torch.zeros_like(free)
+        >>> goal[0, :, 2] = True  # the last column
+        >>> distance, heading = route_field(free, goal, 1.0)
+        >>> distance[0].tolist(), heading[0].abs().tolist()  # the route runs along +x (columns)
+        ([[2.0, 1.0, 0.0], [2.0, 1.0, 0.0]], [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    """
+    distance = distance_field(free, goal, cell)
+    finite = torch.where(torch.isfinite(distance), distance, distance[torch.isfinite(distance)].max() + cell)
+    d_row, d_col = torch.gradient(finite, dim=(1, 2))
+    return distance, torch.atan2(-d_row, -d_col)
+
 class OraclePolicy(TensorDictModuleBase):
     """Follow the planned route from the true ``"state"`` (see the module docstring).
 

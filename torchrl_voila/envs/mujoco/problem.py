@@ -17,6 +17,8 @@ the initial belief, the observation and its likelihood, the rewards and the worl
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 from tensordict import TensorDict
@@ -133,6 +135,27 @@ class RobotProblem(POMDPModel):
         """The robot's planar pose: ``xy`` ``[..., 2]`` and heading ``[...]``."""
         orientation = state["orientation"]
         return state["position"][..., :2], torch.atan2(orientation[..., 1], orientation[..., 0])
+
+    def route_return(self, distance: torch.Tensor, yaw: torch.Tensor, heading: torch.Tensor,
+                     goal_reward: float) -> torch.Tensor:
+        """The discounted return of turning from ``yaw`` onto ``heading`` in place, then driving
+        ``distance`` metres at the forward command's speed to a goal worth ``goal_reward``, one
+        step cost (-1) per decision: ``n = d / (v dt) + |turn| / (w dt)`` decisions (fractional),
+        ``-sum_{i<n} gamma^i + gamma^n * goal_reward``. The robot problems' leaf values.
+
+        Examples:
+            >>> from torchrl_voila.envs.mujoco import TargetFinding
+            >>> model = TargetFinding(seed=0)
+            >>> at_goal = model.route_return(torch.zeros(1), torch.zeros(1), torch.zeros(1), 100.0)
+            >>> far = model.route_return(torch.ones(1), torch.zeros(1), torch.zeros(1), 100.0)
+            >>> float(at_goal), bool(far < at_goal)
+            (100.0, True)
+        """
+        turn = (torch.remainder(yaw - heading + math.pi, 2 * math.pi) - math.pi).abs()
+        dt = self.commands.decision_time
+        n = distance / (self.commands.forward_speed * dt) + turn / (self.commands.turn_rate * dt)
+        gamma = self.discount
+        return -(1 - gamma ** n) / (1 - gamma) + gamma ** n * goal_reward
 
     def check_state_values(self, state: TensorDict) -> None:
         """Refuse states no episode can reach: non-finite values, a degenerate orientation, a

@@ -307,7 +307,7 @@ class TargetFinding(RobotProblem):
         cached = self.__dict__.get("_goal_field_cache")
         if cached is not None and cached[0].device == self.device:
             return cached
-        from torchrl_voila.envs.mujoco.oracle import distance_field
+        from torchrl_voila.envs.mujoco.oracle import route_field
 
         cell = self.leaf_cell
         (rows, cols), centres = grid_cells(self.world_bounds, cell)
@@ -317,10 +317,8 @@ class TargetFinding(RobotProblem):
         free = ~disc_hits_rectangles(centres, self.robot.radius, rectangles)
         targets = boxes + torch.tensor([TARGET_OFFSET, 0.0])
         goal = (centres.unsqueeze(0) - targets.unsqueeze(1)).norm(dim=-1) <= self.reach_radius  # [2, cells]
-        distance = distance_field(free.expand(2, -1).reshape(2, rows, cols), goal.reshape(2, rows, cols), cell)
-        finite = torch.where(torch.isfinite(distance), distance, distance[torch.isfinite(distance)].max() + cell)
-        d_row, d_col = torch.gradient(finite, dim=(1, 2))
-        cached = (distance.to(self.device), torch.atan2(-d_row, -d_col).to(self.device), targets.to(self.device))
+        distance, heading = route_field(free.expand(2, -1).reshape(2, rows, cols), goal.reshape(2, rows, cols), cell)
+        cached = (distance.to(self.device), heading.to(self.device), targets.to(self.device))
         object.__setattr__(self, "_goal_field_cache", cached)
         return cached
 
@@ -355,11 +353,7 @@ class TargetFinding(RobotProblem):
         straight = ((xy - target).norm(dim=-1) - self.reach_radius).clamp_min(0.0)
         # off the nominal scene's free cells (a box elsewhere in the state): the straight distance
         d = torch.where(torch.isfinite(routed), torch.maximum(routed, straight), straight)
-        turn = (torch.remainder(yaw - heading[side, row, col] + math.pi, 2 * math.pi) - math.pi).abs()
-        dt = self.commands.decision_time
-        n = d / (self.commands.forward_speed * dt) + turn / (self.commands.turn_rate * dt)
-        gamma = self.discount
-        value = -(1 - gamma ** n) / (1 - gamma) + gamma ** n * GOAL_REWARD
+        value = self.route_return(d, yaw, heading[side, row, col], GOAL_REWARD)
         gap = rectangle_distance(xy, self.scene_rectangles(state)).min(-1).values - self.robot.radius
         shortfall = ((self.leaf_clearance - gap) / self.leaf_clearance).clamp(0.0, 1.0)
         return (value - self.leaf_clearance_penalty * shortfall.square()).float()
