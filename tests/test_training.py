@@ -331,6 +331,19 @@ def _steps(calls):
     return lambda s, k, m: calls.append((s, k))
 
 
+def test_provenance_differences_name_an_option_recorded_before_and_unset_now():
+    from torchrl_voila.trainers.training import _differences
+
+    data = {"checksum": "c" * 64, "num_transitions": 10}
+    before = {"data": data, "config_hash": "a" * 64, "upstream": {},
+              "config": {"likelihood_steps": 5, "likelihood_state_keys": ["position"]}}
+    now = {"data": data, "config_hash": "b" * 64, "upstream": {}, "config": {"likelihood_steps": 5}}
+    assert _differences(before, now) == ["likelihood_state_keys=['position'], now likelihood_state_keys='<absent>'"]
+    assert _differences(before, dict(before)) == []
+    # a hash change the recorded fields do not explain is still a difference
+    assert _differences(dict(before, config=now["config"]), now) == ["the configuration aaaaaaaaaaaa..., now bbbbbbbbbbbb..."]
+
+
 def test_a_stage_reused_under_another_config_is_an_error_or_retrained_with_force(data_dir, tmp_path):
     run = tmp_path / "run"
     train_voila(data_dir, run, config=TINY, **QUIET)

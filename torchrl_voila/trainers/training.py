@@ -197,10 +197,15 @@ def _differences(recorded: dict | None, expected: dict) -> list[str]:
         out.append(f"the data set {_short(old_data.get('checksum'))} ({old_data.get('num_transitions')} transitions), "
                    f"now {_short(new_data['checksum'])} ({new_data['num_transitions']} transitions)")
     if recorded.get("config_hash") != expected["config_hash"]:
-        old_config = recorded.get("config", {})
-        for field, value in expected["config"].items():
-            if old_config.get(field, "<absent>") != value:
-                out.append(f"{field}={old_config.get(field, '<absent>')!r}, now {field}={value!r}")
+        old_config, new_config = recorded.get("config", {}), expected["config"]
+        # both ways: an option recorded only when set (likelihood_state_keys) and now unset is
+        # absent from this call's config, and still a difference
+        fields = list(new_config) + [field for field in old_config if field not in new_config]
+        changed = [field for field in fields if old_config.get(field, "<absent>") != new_config.get(field, "<absent>")]
+        out += [f"{field}={old_config.get(field, '<absent>')!r}, now {field}={new_config.get(field, '<absent>')!r}"
+                for field in changed]
+        if not changed:  # a hash of something the recorded fields do not show
+            out.append(f"the configuration {_short(recorded.get('config_hash'))}, now {_short(expected['config_hash'])}")
     for name, value in expected["upstream"].items():
         if recorded.get("upstream", {}).get(name) != value:
             out.append(f"the {name} networks {_short(recorded.get('upstream', {}).get(name))}, now {_short(value)}")
