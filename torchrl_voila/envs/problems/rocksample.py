@@ -298,7 +298,10 @@ class RockSample(POMDPModel):
     def leaf_value_bound(self) -> str:
         """``"lower"`` for ``"exit"`` (a policy any belief can follow); ``"upper"`` for
         ``"tour"``, which takes the rocks' states for granted (approximately: it is the greedy
-        tour, so where the greedy order is far from the best one it can fall below)."""
+        tour, so where the greedy order is far from the best one it can fall below; and with
+        ``tour_check_steps > 0`` it charges steps for CHECKs that a rover knowing the rocks would
+        not make, so it is a declared cap rather than a strict bound: the cap is what was
+        measured, docs/results.md 'RockSample(7, 8) toward 18 / 20')."""
         return "lower" if self.heuristic == "exit" else "upper"  # "mdp": exactly the full-information optimum
 
     def _option_tour_discounts(self) -> tuple[torch.Tensor, torch.Tensor]:
