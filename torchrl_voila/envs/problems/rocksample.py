@@ -323,21 +323,12 @@ class RockSample(POMDPModel):
         position = torch.stack([cells // n, cells % n], -1).to(torch.int32)  # [n*n, 2]
         distance = (self._rock_xy - position.unsqueeze(1)).abs().sum(-1, dtype=torch.int32)
         key = (distance * k + self._rock_ids).unsqueeze(1).expand(-1, 2**k, -1).reshape(-1, k)
-        remaining = in_subset.expand(n * n, -1, -1).reshape(-1, k).clone()
+        remaining = in_subset.expand(n * n, -1, -1).reshape(-1, k)
         rows = remaining.shape[0]
         x = position[:, 0].float().repeat_interleave(2**k)
-        elapsed = torch.zeros(rows, device=dev)
         rock_discount = torch.zeros(rows, k, device=dev)
-        for _ in range(k):
-            nearest_key = torch.where(remaining, key, self._no_rock_key).amin(-1)
-            has_rock = nearest_key < self._no_rock_key
-            nearest = torch.where(has_rock, nearest_key % k, 0).long()
-            arrival = elapsed + (nearest_key // k).float()
-            rock_discount[torch.arange(rows, device=dev), nearest] += torch.where(has_rock, gamma**arrival, 0.0)
-            elapsed = torch.where(has_rock, arrival + 1.0, elapsed)
-            x = torch.where(has_rock, self._rock_x[nearest], x)
-            remaining &= self._rock_ids != nearest.unsqueeze(1)
-            key = self._rock_to_rock_key[nearest]
+        for has_rock, nearest, sample_step, elapsed, x in self._tour_picks(remaining, key, x, check_steps=0):
+            rock_discount[torch.arange(rows, device=dev), nearest] += torch.where(has_rock, gamma**sample_step, 0.0)
         exit_discount = gamma ** (elapsed + (n - 1) - x)
         return rock_discount.reshape(n * n, 2**k, k), exit_discount.reshape(n * n, 2**k)
 
@@ -434,27 +425,39 @@ class RockSample(POMDPModel):
             good = (state["rocks"].long() * self._rock_bits).sum(-1)
             return torch.where(state["exited"], 0.0, self._mdp_value.view(-1)[cell * 2**k + good])
         position = state["position"].to(torch.int32)
-        remaining = state["rocks"].clone()
+        remaining = state["rocks"]
         # Tie-break keys distance * k + rock id (unique per row, so the nearest rock is the same
         # on every device): from the rover's cell now, and from rock to rock after each pick.
         distance = (self._rock_xy - position.unsqueeze(1)).abs().sum(-1, dtype=torch.int32)  # [N, k]
         key = distance * k + self._rock_ids
         x = position[:, 0].float()
-        elapsed = torch.zeros_like(x)  # steps taken so far in the tour
         collected = torch.zeros_like(x)  # discounted rock rewards so far
         best = EXIT_REWARD * gamma ** (last - x)  # j = 0: exit at once
-        # Loop over picks only (at most k; no early exit, which would cost a device sync per
-        # pick and rarely triggers on a large batch); every pick is batched over N.
+        for has_rock, _, sample_step, elapsed, x in self._tour_picks(remaining, key, x, self.tour_check_steps):
+            collected = torch.where(has_rock, collected + GOOD_ROCK_REWARD * gamma**sample_step, collected)
+            best = torch.maximum(best, collected + EXIT_REWARD * gamma ** (elapsed + last - x))
+        return torch.where(state["exited"], 0.0, best)
+
+    def _tour_picks(self, remaining: torch.Tensor, key: torch.Tensor, x: torch.Tensor, check_steps: int):
+        """The picks of the nearest-neighbour tour through the ``remaining`` rocks (``bool[N, k]``,
+        not modified), batched over rows: ``k`` times ``(has_rock, nearest, sample_step, elapsed,
+        x)``, ``[N]`` each. ``key`` (``[N, k]``, ``distance * k + rock id``: unique per row, so the
+        nearest rock is the same on every device) is from the start cell; ``x`` the start column.
+        Each pick walks to the nearest remaining rock, spends ``check_steps`` more steps and
+        SAMPLEs it on step ``sample_step``; ``elapsed`` (steps taken after the SAMPLE) and ``x``
+        are where the tour then stands. A row without a rock left stays put (``has_rock``
+        False). The loop runs over the ``k`` picks only, with no early exit (it would cost a
+        device sync per pick and rarely triggers on a large batch)."""
+        k = self.k
+        remaining = remaining.clone()
+        elapsed = torch.zeros_like(x)
         for _ in range(k):
             nearest_key = torch.where(remaining, key, self._no_rock_key).amin(-1)
             has_rock = nearest_key < self._no_rock_key
             nearest = torch.where(has_rock, nearest_key % k, 0).long()
-            walk = (nearest_key // k).float() + self.tour_check_steps
-            # Walk `walk` steps (and check), then SAMPLE (+10) on step `elapsed + walk`.
-            collected = torch.where(has_rock, collected + GOOD_ROCK_REWARD * gamma ** (elapsed + walk), collected)
-            elapsed = torch.where(has_rock, elapsed + walk + 1.0, elapsed)
+            sample_step = elapsed + (nearest_key // k).float() + check_steps
+            elapsed = torch.where(has_rock, sample_step + 1.0, elapsed)
             x = torch.where(has_rock, self._rock_x[nearest], x)
             remaining &= self._rock_ids != nearest.unsqueeze(1)  # rows without a rock have none left
             key = self._rock_to_rock_key[nearest]
-            best = torch.maximum(best, collected + EXIT_REWARD * gamma ** (elapsed + last - x))
-        return torch.where(state["exited"], 0.0, best)
+            yield has_rock, nearest, sample_step, elapsed, x
