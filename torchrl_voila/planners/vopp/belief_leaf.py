@@ -114,10 +114,8 @@ def add_option_values(tree: VOPPTree, model, sim_child: torch.Tensor, next_state
     pair_state = take_rows(next_state, pair_sim)
     observation = tree.node_observation.index_select(0, children.index_select(0, pair_child))
     log_weight = model._observation_log_prob(pair_state, action.index_select(0, pair_sim), observation).to(dtype)
-    if temperature != 1.0:
-        log_weight = log_weight * temperature
     num = children.numel()
-    weight = group_relative_weights(log_weight, pair_child, num)
+    weight = group_relative_weights(log_weight, pair_child, num, temperature)
     weighted = torch.zeros(num, values.shape[1], dtype=dtype, device=device)
     weighted.index_add_(0, pair_child, weight.unsqueeze(1) * values.index_select(0, pair_sim))
     mass = torch.zeros(num, dtype=dtype, device=device).index_add_(0, pair_child, weight)

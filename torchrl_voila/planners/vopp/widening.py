@@ -108,8 +108,10 @@ def _join_existing(tree: VOPPTree, edges: torch.Tensor, edge_of: torch.Tensor, g
     return torch.where(num_children.index_select(0, edge_of) > 0, chosen, -1)
 
 
-def group_relative_weights(log_weight: torch.Tensor, group: torch.Tensor, num_groups: int) -> torch.Tensor:
-    """``exp(log_weight - max of its group)``: importance weights, each group's largest 1.
+def group_relative_weights(log_weight: torch.Tensor, group: torch.Tensor, num_groups: int,
+                           temperature: float = 1.0) -> torch.Tensor:
+    """``exp(t * log_weight - max of its group)``: importance weights raised to the power
+    ``t = temperature`` (``VOPPConfig.widening_temperature``), each group's largest 1.
 
     NaN log-weights count as ``-inf``; a group where every weight vanishes gets equal weights
     (no state explains the observation: fall back to uniform rather than divide by zero).
@@ -118,6 +120,8 @@ def group_relative_weights(log_weight: torch.Tensor, group: torch.Tensor, num_gr
         >>> group_relative_weights(torch.tensor([0.0, -1.0, -math.inf, -math.inf]), torch.tensor([0, 0, 1, 1]), 2)
         tensor([1.0000, 0.3679, 1.0000, 1.0000])
     """
+    if temperature != 1.0:
+        log_weight = log_weight * temperature
     log_weight = torch.nan_to_num(log_weight, nan=-math.inf)
     top = torch.full((num_groups,), -math.inf, dtype=log_weight.dtype, device=log_weight.device)
     top = top.scatter_reduce_(0, group, log_weight, "amax", include_self=True)
@@ -150,11 +154,9 @@ def resample_within_children(
     device = child.device
     num = child.numel()
     log_weight = model._observation_log_prob(next_state, action, child_observation).to(torch.float64)
-    if temperature != 1.0:
-        log_weight = log_weight * temperature
     nodes, group = torch.unique(child, return_inverse=True)
     num_groups = nodes.numel()
-    weight = group_relative_weights(log_weight, group, num_groups)
+    weight = group_relative_weights(log_weight, group, num_groups, temperature)
     order = torch.argsort(group, stable=True)
     sorted_weight = weight.index_select(0, order)
     counts = torch.bincount(group, minlength=num_groups)
